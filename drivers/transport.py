@@ -1,0 +1,105 @@
+"""Transports: how the drivers' register-level exchange reaches the hardware.
+
+The drivers speak one language to the rig: DAC codes down; counter values, ADC codes and
+status bits up, one frame per tick (`BoardTransport`); drive set-up on the chain
+(`DriveChain`). Only the transport differs: a direct call into a stand-in object the caller
+hands in (lockstep), a serial or CAN link to the stand-in process, or the real rig.
+Backends are found by name in `BOARD_TRANSPORTS` (python-can's registry pattern).
+"""
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.errors import TransportError
+
+
+@dataclass
+class BoardFrame:
+    """One frame up from the I/O board (register values at the end of a tick)."""
+
+    seq: int  # 16-bit sequence number, +1 per frame
+    counters: np.ndarray  # raw 24-bit counter values
+    adc: np.ndarray  # signed 16-bit ADC codes
+    status: int  # status bits (drive alarm outputs, enable inputs)
+
+
+class BoardTransport(ABC):
+    """The I/O board link: one exchange per tick."""
+
+    def exchange(self, dac_codes: np.ndarray) -> BoardFrame:
+        """Send the DAC codes for the next period; returns the board's newest frame."""
+        if self.closed:
+            raise TransportError("board transport is closed")
+        return self._exchange(dac_codes)
+
+    @abstractmethod
+    def _exchange(self, dac_codes: np.ndarray) -> BoardFrame: ...
+
+    closed = False
+
+    def close(self):
+        self.closed = True
+
+
+class DriveChain(ABC):
+    """The drives' set-up path, addressed by axis (the chain address or node id)."""
+
+    @abstractmethod
+    def configure_torque_mode(self, axis: int) -> dict:
+        """Put a drive in torque mode with analog command; returns its read-back settings."""
+
+    @abstractmethod
+    def servo(self, axis: int, on: bool): ...
+
+    @abstractmethod
+    def alarms(self, axis: int) -> list[str]:
+        """Latched alarm codes of a drive (empty when healthy)."""
+
+    @abstractmethod
+    def clear_alarms(self, axis: int): ...
+
+    def close(self):
+        """Release the link (nothing to release by default)."""
+
+
+class LockstepBoard(BoardTransport):
+    """Direct call into a stand-in object that has `exchange(codes) -> sample`.
+
+    The stand-in is stepped by exactly one control period per exchange, so a run is
+    deterministic for a seed. drivers/ never imports the stand-in: the caller hands it in.
+    """
+
+    def __init__(self, standin):
+        self._standin = standin
+
+    def _exchange(self, dac_codes):
+        s = self._standin.exchange(dac_codes)
+        return BoardFrame(seq=s.seq, counters=s.counters, adc=s.adc, status=s.status)
+
+
+class LockstepChain(DriveChain):
+    """Drive set-up by direct calls into the stand-in's drive models (`drive_on_axis`)."""
+
+    def __init__(self, standin):
+        self._standin = standin
+
+    def configure_torque_mode(self, axis):
+        d = self._standin.drive_on_axis(axis)
+        d.torque_mode = True
+        d.analog_mode = True
+        return {"torque_mode": d.torque_mode, "analog_mode": d.analog_mode}
+
+    def servo(self, axis, on):
+        self._standin.drive_on_axis(axis).servo_on = bool(on)
+
+    def alarms(self, axis):
+        return list(self._standin.drive_on_axis(axis).alarms)
+
+    def clear_alarms(self, axis):
+        self._standin.drive_on_axis(axis).clear_alarms()
+
+
+BOARD_TRANSPORTS = {"lockstep": LockstepBoard}
+CHAIN_TRANSPORTS = {"lockstep": LockstepChain}

@@ -1,0 +1,1 @@
+"""Controllers: pure maths functions with thin stateful blocks on top."""
