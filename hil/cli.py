@@ -1,19 +1,33 @@
-"""The `hil` command line."""
+"""The `hil` command line: each subcommand lives in its own module with its own arguments."""
 
-import argparse
+import importlib
 import sys
+
+# subcommand -> (module with main(argv) -> int, one-line help)
+COMMANDS = {
+    "demo": ("hil.demo", "joint PD demo run on the in-process stand-in"),
+    "sim": ("hil.sim", "run the stand-in of the rig as its own process (ptys, CAN server)"),
+    "run": ("hil.runner", "run an experiment setup headless and print its summary"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: hil COMMAND [options]", "", "commands:"]
+    lines += [f"  {name:<8}{help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="hil", description="Dual-arm HIL controller service")
-    sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("demo", help="joint PD demo run on the in-process stand-in")
-    args = parser.parse_args(argv)
-    if args.command == "demo":
-        from hil.demo import main as demo
-
-        return demo()
-    return 2
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"hil: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return module.main(rest)
 
 
 if __name__ == "__main__":

@@ -73,7 +73,12 @@ def settling_time(t, q, q_d, t_step, band) -> float:
     return float(t[outside[-1] + 1] - t_step)
 
 
-def main() -> int:
+# Table D-1's maximum friction torque: a PD stops anywhere its torque cannot overcome it.
+FRICTION_NM = ArmModel().f_coulomb
+
+
+def main(argv=None) -> int:
+    """`hil demo`: no options; runs on embedded defaults."""
     step = np.array([[0.3, -0.4], [-0.3, 0.4]])
     run = run_joint_pd(step)
     print("Joint PD on the in-process stand-in (thesis rig, friction on, 1 ms ticks)")
@@ -82,13 +87,14 @@ def main() -> int:
     print("accelerometer biases found at rest (m/s^2): "
           + ", ".join(f"{'LR'[arm]}{'xy'[ax]} {b:+.3f}"
                       for (arm, ax), b in sorted(run.accel_bias.items())))
-    print(f"{'joint':<10}{'step rad':>10}{'final err rad':>15}{'5% settle s':>13}"
-          f"{'peak tau N m':>14}")
+    print(f"{'joint':<10}{'step rad':>10}{'final err rad':>15}{'stiction/K rad':>16}"
+          f"{'5% settle s':>13}{'peak tau N m':>14}")
     for a, arm in enumerate(("left", "right")):
         for j in range(2):
             s = step[a, j]
             ts = settling_time(run.t, run.q[:, a, j], run.q_d[:, a, j], 0.3, 0.05 * abs(s))
             err = run.q[-1, a, j] - run.q_d[-1, a, j]
-            print(f"{arm + ' ' + str(j + 1):<10}{s:>10.3f}{err:>15.5f}{ts:>13.3f}"
+            band = FRICTION_NM[j] / run.pd.k[a, j]
+            print(f"{arm + ' ' + str(j + 1):<10}{s:>10.3f}{err:>15.5f}{band:>16.5f}{ts:>13.3f}"
                   f"{np.abs(run.tau[:, a, j]).max():>14.2f}")
     return 0
