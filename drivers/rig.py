@@ -159,19 +159,22 @@ def validate(rig: RigDescription):
             raise RigDescriptionError(f"{w}.drive", f"must be one of {DRIVE_KINDS}, "
                                                     f"got {j.drive!r}")
         if (j.drive, j.axis) in axes_seen:
+            first = axes_seen[(j.drive, j.axis)]
             raise RigDescriptionError(f"{w}.axis", f"duplicate {j.drive} axis {j.axis} "
-                                                   f"(already used by {axes_seen[(j.drive, j.axis)]})")
+                                                   f"(already used by {first})")
         axes_seen[(j.drive, j.axis)] = w
         if j.drive == "nsk":
             claim("dac", j.dac_channel, N_DAC, f"{w}.dac_channel")
         claim("counter", j.counter_channel, N_COUNTERS, f"{w}.counter_channel")
         if j.counts_per_rev <= 0:
-            raise RigDescriptionError(f"{w}.counts_per_rev", f"must be > 0, got {j.counts_per_rev}")
+            raise RigDescriptionError(f"{w}.counts_per_rev",
+                                      f"must be > 0, got {j.counts_per_rev}")
         if j.direction not in (-1, 1):
             raise RigDescriptionError(f"{w}.direction", f"must be +1 or -1, got {j.direction}")
         if not j.torque_at_10v_nm or not math.isfinite(j.torque_at_10v_nm):
             raise RigDescriptionError(f"{w}.torque_at_10v_nm",
-                                      f"scale must be finite and non-zero, got {j.torque_at_10v_nm}")
+                                      "scale must be finite and non-zero, "
+                                      f"got {j.torque_at_10v_nm}")
         if not 0 < j.torque_limit_nm <= abs(j.torque_at_10v_nm):
             raise RigDescriptionError(f"{w}.torque_limit_nm",
                                       f"must be in (0, {abs(j.torque_at_10v_nm)}], "

@@ -127,7 +127,8 @@ class RigIO:
         if np.any(np.abs(tau) > self._limit):
             self.clamped += 1
         for k, j in enumerate(self._joints):
-            t = min(max(tau[k // 2, k % 2], -self._limit[k // 2, k % 2]), self._limit[k // 2, k % 2])
+            limit = self._limit[k // 2, k % 2]
+            t = min(max(tau[k // 2, k % 2], -limit), limit)
             self._codes[j.dac_channel] = torque_to_dac_code(t * j.direction, j.torque_at_10v_nm)
         self._receive(self.board.exchange(self._codes))
         return self.measurement

@@ -60,7 +60,7 @@ class DriveChain(ABC):
     @abstractmethod
     def clear_alarms(self, axis: int): ...
 
-    def close(self):
+    def close(self):  # noqa: B027 - optional hook: most chains have nothing to release
         """Release the link (nothing to release by default)."""
 
 

@@ -65,7 +65,10 @@ ACCEL_TYPES = {
 
 
 def antialias_cutoff_hz(r_ohm: float, c_farad: float) -> float:
-    """Cut-off of the switched-capacitor Butterworth (3.4.4): f_clk = 1/(1.69 R C), f_c = f_clk/50."""
+    """Cut-off (Hz) of the switched-capacitor Butterworth (3.4.4).
+
+    f_clk = 1/(1.69 R C), f_c = f_clk / 50.
+    """
     return 1.0 / (1.69 * r_ohm * c_farad) / 50.0
 
 

@@ -35,8 +35,11 @@ def design_pd(model: ArmModel, zeta: float, settling_time: float) -> JointPD:
 
 def run_joint_pd(step: np.ndarray, *, rig: RigDescription | None = None, friction=True,
                  zeta=0.9, settling_time=0.25, hold_s=0.3, move_s=1.5, period_s=1e-3,
-                 seed=0, noise=True) -> PdRun:
-    """Hold the home pose for hold_s, then step the set point by `step` ([arm, joint], rad)."""
+                 seed=0, noise=True, pd: JointPD | None = None) -> PdRun:
+    """Hold the home pose for hold_s, then step the set point by `step` ([arm, joint], rad).
+
+    Gains are `pd`, or appendix C's from the model's worst-case inertia, zeta, settling_time.
+    """
     rig = rig or RigDescription()
     cfg = standin_config(rig, seed=seed, noise=noise)
     cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, friction=friction))
@@ -45,7 +48,7 @@ def run_joint_pd(step: np.ndarray, *, rig: RigDescription | None = None, frictio
     m = io.start()
     bias = io.calibrate_accelerometers()
     io.enable()
-    pd = design_pd(ArmModel(), zeta, settling_time)
+    pd = pd or design_pd(ArmModel(), zeta, settling_time)
     vel = BackwardDifference(period_s)
     home = m.q.copy()
     n_hold, n = round(hold_s / period_s), round((hold_s + move_s) / period_s)

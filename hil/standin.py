@@ -26,8 +26,8 @@ def standin_config(rig: RigDescription, plant: PlantConfig | None = None,
                           sensor_type=a.sensor, radius=a.radius_m) for a in rig.accels]
     base = StandInConfig()
     # Keep the stand-in's own sensor offsets (the host does not know them: it calibrates).
-    accels = [dataclasses.replace(a, bias_g=b.bias_g) for a, b in zip(accels, base.accels)] + \
-        accels[len(base.accels):]
+    biases = [b.bias_g for b in base.accels] + [0.0] * max(0, len(accels) - len(base.accels))
+    accels = [dataclasses.replace(a, bias_g=b) for a, b in zip(accels, biases, strict=False)]
     home = tuple(tuple(rig.joint(arm, j).zero_offset_rad for j in (1, 2)) for arm in ARMS)
     plant = dataclasses.replace(plant or PlantConfig(), q0=home)
     return dataclasses.replace(base, plant=plant, joints=tuple(joints), accels=tuple(accels),
