@@ -54,9 +54,10 @@ class AccelConfig:
         return ACCEL_DATASHEETS[self.sensor][1] if s is None else s
 
 
-# CHOSEN home pose (the counters are cleared there): mirror-symmetric, elbows up, the
-# end-effectors 0.38 m apart at y = 0.27 m in the common frame.
-HOME_POSE = {"left": (0.9, 1.6), "right": (math.pi - 0.9, -1.6)}
+# CHOSEN home pose (the counters are cleared there): mirror-symmetric, elbows out (away from
+# the other arm, so the elbow motor housings behind link 2 face outward), the end-effectors
+# 0.24 m apart at y = 0.26 m in the common frame.
+HOME_POSE = {"left": (1.9, -1.6), "right": (math.pi - 1.9, 1.6)}
 
 
 def thesis_joints() -> tuple[JointConfig, ...]:

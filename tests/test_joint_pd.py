@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from drivers.rig import HOME_POSE
 from hil.control.pd import JointPD, pd_gains
 from hil.demo import run_joint_pd, settling_time
 from hil.model import ArmModel
@@ -39,7 +40,7 @@ def test_pd_moves_each_joint_to_a_new_set_point_within_its_designed_settling_tim
     zeta, ts = 0.7, 0.3
     step = np.zeros((2, 2))
     step[arm, joint] = STEP[arm, joint]
-    home = np.array([[0.9, 1.6], [math.pi - 0.9, -1.6]])
+    home = np.array([HOME_POSE["left"], HOME_POSE["right"]])
     target = home + step
     inertia = np.array([model.joint_inertia(target[a, 1]) for a in range(2)])
     run = run_joint_pd(step, friction=False, hold_s=0.2, move_s=1.0,
@@ -47,11 +48,12 @@ def test_pd_moves_each_joint_to_a_new_set_point_within_its_designed_settling_tim
     band = 0.05 * abs(step[arm, joint])
     t_settle = settling_time(run.t, run.q[:, arm, joint], run.q_d[:, arm, joint], 0.2, band)
     assert t_settle <= ts
-    # At rest the error is left by the 12-bit DAC: one code is tau_max / 2048 N m, which the
-    # PD balances with an error of up to that over K.
+    # Near rest the 12-bit DAC decides: one code is tau_max / 2048 N m. Without friction a
+    # joint whose command rounds to code 0 coasts until K e reaches a code, so the loop ends
+    # in a small limit cycle of about one code either side: |e| <= 2 codes / K.
     dac_step = np.array([model.tau_max] * 2) / 2048
     err = np.abs(run.q[-1] - target)
-    assert np.all(err <= dac_step / run.pd.k + 2 * 2 * math.pi / 409600), err
+    assert np.all(err <= 2 * dac_step / run.pd.k + 2 * 2 * math.pi / 409600), err
 
 
 def test_pd_with_the_thesis_friction_stops_within_the_coulomb_band():

@@ -1,0 +1,128 @@
+"""Every per-tick safety check trips on its own condition, names it, and nothing else trips."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from drivers.rig import HOME_POSE
+from drivers.rig_io import Measurement
+from hil.safety import SafetyLimits, SafetyMonitor
+
+BASES = np.array([[-0.2, 0.0, 0.0], [0.2, 0.0, 0.0]])
+HOME = np.array([HOME_POSE["left"], HOME_POSE["right"]])
+
+
+def ee_of(q):
+    out = np.zeros((2, 2))
+    for a in range(2):
+        p1, p2 = q[a, 0], q[a, 0] + q[a, 1]
+        out[a] = BASES[a, :2] + 0.2207 * np.array([math.cos(p1), math.sin(p1)]) + \
+            0.1603 * np.array([math.cos(p2), math.sin(p2)])
+    return out
+
+
+def healthy(q=HOME, seq=1):
+    m = Measurement()
+    m.q[:] = q
+    m.enabled[:] = True
+    m.seq = seq
+    return m
+
+
+def check(monitor, m=None, qd=None, tau=None, t=0.0, missed=False):
+    m = m or healthy()
+    qd = np.zeros((2, 2)) if qd is None else qd
+    tau = np.zeros((2, 2)) if tau is None else tau
+    return monitor.check(t, m, qd, ee_of(m.q), tau, missed)
+
+
+def monitor(**limits):
+    return SafetyMonitor(SafetyLimits(**limits), BASES)
+
+
+def test_a_healthy_tick_passes():
+    assert check(monitor()) is None
+
+
+def test_torque_beyond_the_limit_is_clamped_and_counted_not_a_fault():
+    mon = monitor()
+    tau = np.array([[100.0, -20.0], [1.0, 0.0]])
+    assert check(mon, tau=tau) is None
+    np.testing.assert_array_equal(tau, [[88.2, -9.8], [1.0, 0.0]])
+    assert mon.clamped == 1
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_nan_or_inf_in_the_command_is_a_fault(bad):
+    tau = np.zeros((2, 2))
+    tau[1, 0] = bad
+    assert check(monitor(), tau=tau)[0] == "nan_in_command"
+
+
+def test_joint_velocity_limit():
+    qd = np.zeros((2, 2))
+    qd[1, 1] = -30.0
+    reason, detail = check(monitor(), qd=qd)
+    assert reason == "joint_velocity" and "right joint 2" in detail
+
+
+def test_joint_soft_limit():
+    q = HOME.copy()
+    q[0, 1] = 2.9
+    reason, detail = check(monitor(), m=healthy(q))
+    assert reason == "joint_limit" and "left joint 2" in detail
+
+
+def test_workspace_limit():
+    reason, _ = check(monitor(workspace=(-0.65, 0.65, 0.27, 0.55)))
+    assert reason == "workspace"  # the home pose's end-effectors sit at y = 0.256 m
+
+
+def test_arm_collision_from_the_physical_links():
+    q = HOME.copy()
+    q[1] = (3.0, 0.3)  # Right arm swung across to the Left arm: its tip by the Left link 1
+    reason, detail = check(monitor(), m=healthy(q))
+    assert reason == "arm_collision"
+
+
+def test_obstacle_collision():
+    mon = SafetyMonitor(SafetyLimits(), BASES, obstacles=[(0.0, 0.6, 0.01),
+                                                          (*ee_of(HOME)[0], 0.005)])
+    reason, detail = check(mon)
+    assert reason == "obstacle_collision" and detail.startswith("obstacle 1")
+
+
+def test_drive_alarm_and_estop_bits():
+    m = healthy()
+    m.drive_alarm[0, 1] = True
+    assert check(monitor(), m=m) == ("drive_alarm", "left joint 2 alarm output set")
+    m = healthy()
+    m.enabled[1] = False
+    assert check(monitor(), m=m) == ("estop", "right enable input open")
+
+
+def test_stale_sensor_data_after_the_allowed_repeated_frames():
+    mon = monitor(max_lost_frames=3)
+    results = [check(mon, m=healthy(seq=7)) for _ in range(4)]
+    assert results[:3] == [None, None, None]
+    assert results[3][0] == "sensor_stale"
+
+
+def test_missed_deadlines_fault_only_after_the_allowed_time():
+    mon = monitor(max_late_ms=20.0)
+    period = 1e-3
+    out = [check(mon, t=k * period, m=healthy(seq=k), missed=True) for k in range(25)]
+    first = next(k for k, r in enumerate(out) if r)
+    assert out[first][0] == "deadline"
+    assert first == 21  # late since t = 0: 21 ms > 20 ms at tick 21
+    # A single on-time tick resets the count.
+    mon = monitor(max_late_ms=20.0)
+    for k in range(40):
+        assert check(mon, t=k * period, m=healthy(seq=k), missed=(k % 15 != 0)) is None
+
+
+def test_parent_lost():
+    mon = SafetyMonitor(SafetyLimits(), BASES, parent_pid=os.getppid() + 1)
+    assert check(mon)[0] == "parent_lost"
