@@ -20,7 +20,6 @@ from firmware_sim.dynamics import (
     mass_matrix,
     point_jacobian,
     point_on_link2,
-    rigid_forward,
 )
 from firmware_sim.params import ArmParams, RigParams
 
@@ -143,17 +142,20 @@ def _friction_modes(p, fr, q, qd, tau0, tau1, stuck, fsign):
 @njit(cache=True, error_model="numpy")
 def _arm_accel(p, fr, q, qd, tau0, tau1, stuck, fsign):
     """qdd of one arm with its friction modes fixed (rad/s^2)."""
+    if stuck[0] and stuck[1]:
+        return 0.0, 0.0
     ff0 = fr[1, 0] * fsign[0] + fr[2, 0] * qd[0]
     ff1 = fr[1, 1] * fsign[1] + fr[2, 1] * qd[1]
     m11, m12, m22 = mass_matrix(p, q[1])
     v1, v2 = coriolis_centrifugal(p, q[1], qd[0], qd[1])
-    if stuck[0] and stuck[1]:
-        return 0.0, 0.0
+    r1 = tau0 - ff0 - v1
+    r2 = tau1 - ff1 - v2
     if stuck[0]:
-        return 0.0, (tau1 - v2 - ff1) / m22
+        return 0.0, r2 / m22
     if stuck[1]:
-        return (tau0 - v1 - ff0) / m11, 0.0
-    return rigid_forward(p, q[1], qd[0], qd[1], tau0 - ff0, tau1 - ff1)
+        return r1 / m11, 0.0
+    det = m11 * m22 - m12 * m12
+    return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
 
 
 @njit(cache=True, error_model="numpy")
