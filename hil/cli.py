@@ -8,6 +8,7 @@ COMMANDS = {
     "demo": ("hil.demo", "joint PD demo run on the in-process stand-in"),
     "sim": ("hil.sim", "run the stand-in of the rig as its own process (ptys, CAN server)"),
     "run": ("hil.runner", "run an experiment setup headless and print its summary"),
+    "vars": ("hil.loop.vars", "the symbol table of a setup (TRACE30's .MAP)"),
 }
 
 

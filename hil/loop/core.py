@@ -1,0 +1,485 @@
+"""The real-time loop, generic over the controller.
+
+Each tick: wait for the deadline -> apply the parameter changes due -> read -> `step` (or the
+pose holder's while held) -> write -> publish the symbols and the ring record -> evaluate the
+trigger -> poll commands, never blocking. A controller plugs in as any object with
+
+    step(tick, measurement) -> (tau [arm, joint] N m, status)
+
+and, optionally, `register(table)` (add its symbols before the table is created), `bind(table)`
+(take views of them after), `validate(candidate) -> reason | None` (checked for every
+parameter change), `warmup(measurement)` (exercise JIT paths before tick 0, without keeping
+state), `on_hold(tick, m)` / `on_resume(tick, m)` (freeze and re-base its targets),
+`start_pose` ([arm, joint] rad, reached with the joint PD while configuring), `fault_reason`
+(read when step returns a status other than OK).
+
+A status other than OK ends the run safely: zero torque is written from that tick, the run is
+faulted with the reason and the tick (FINISHED instead stops normally), and everything
+published so far stays in the ring. An exception in step, read or write is turned into a fault
+the same way; nothing escapes the loop.
+"""
+
+import time
+from dataclasses import asdict, dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from hil.loop import shm
+from hil.loop.commands import LoopCommands
+from hil.loop.params import ParamSchedule, group_from_message
+from hil.loop.rig_signals import RigSignals, torque_reason
+from hil.loop.ring import FLAG_HELD, FLAG_LATE, FLAG_OVERRUN, TraceRing
+from hil.loop.states import IllegalTransition, RunState, RunStateMachine
+from hil.loop.symbols import SymbolTable
+from hil.loop.timing import Pacer, Realtime, RealtimeReport, RealtimeRequest, RunGuard
+from hil.loop.trigger import Trigger, TriggerConfig
+
+
+class Status(IntEnum):
+    """What `step` returns beside the torque."""
+
+    OK = 0
+    FINISHED = 1  # the experiment is complete: stop normally (zero torque from this tick)
+    FAULT = 2  # stop safely; the controller's `fault_reason` says why
+    LIMIT = 3  # a safety limit was exceeded
+    SENSOR = 4  # a measurement is implausible
+
+
+@dataclass
+class LoopConfig:
+    """How the loop runs; times in s."""
+
+    period_s: float = 1e-3
+    paced: bool = True  # False: as fast as possible (lockstep only)
+    duration_s: float | None = None  # None: until stopped or the controller finishes
+    ring_capacity: int = 8192  # records (8 s at 1 kHz)
+    capture_rows: int = 20000
+    late_tolerance_s: float | None = None  # a tick later than this is flagged (None: T/10)
+    max_late_in_row: int | None = None  # fault after this many late ticks in a row
+    max_lost_frames_in_row: int | None = 20
+    realtime: RealtimeRequest | None = None
+    wait_for_start_s: float | None = None  # stay armed until a start command (<= this long)
+    calibrate_ticks: int = 200
+    start_move_s: float = 1.0
+    start_settle_s: float = 0.5
+    start_tolerance_rad: float = 0.02
+    spin_s: float = 200e-6
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["realtime"] = None if self.realtime is None else asdict(self.realtime)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LoopConfig":
+        d = dict(d)
+        if d.get("realtime") is not None:
+            d["realtime"] = RealtimeRequest(**d["realtime"])
+        return cls(**d)
+
+
+@dataclass
+class LoopParts:
+    """What a factory hands the loop: the rig I/O, the controller, the pose holder."""
+
+    io: object
+    controller: object
+    holder: object | None = None
+    close: object | None = None  # called once the run is over (release the rig)
+
+
+@dataclass
+class LoopResult:
+    state: str
+    ticks: int
+    fault_reason: str = ""
+    fault_tick: int | None = None
+    late_ticks: int = 0
+    overruns: int = 0
+    max_compute_us: float = 0.0
+    mean_compute_us: float = 0.0
+    param_log: list = field(default_factory=list)
+    transitions: list = field(default_factory=list)
+    realtime: dict = field(default_factory=dict)
+    configure: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def segment_names(prefix: str) -> dict[str, str]:
+    """The shared-memory names of one loop's segments."""
+    return {k: f"{prefix}_{k}" for k in ("sym", "ring", "cap", "cmd")}
+
+
+class Loop:
+    """One run of a controller on a rig. Its segments are named `{prefix}_sym`, `_ring`, `_cap`
+    and `_cmd` (a fresh prefix when none is given); `close(unlink=True)` removes them."""
+
+    def __init__(self, parts: LoopParts, config: LoopConfig | None = None,
+                 prefix: str | None = None, meta: dict | None = None):
+        self.io, self.controller, self.holder = parts.io, parts.controller, parts.holder
+        self._parts = parts
+        self.config = cfg = config or LoopConfig()
+        self.prefix = prefix = prefix or shm.new_prefix()
+        self.names = names = segment_names(prefix)
+        self.table = table = SymbolTable()
+        self._register_loop_symbols(table)
+        self.signals = RigSignals(cfg.max_lost_frames_in_row)
+        self.signals.register(table)
+        for part in (self.controller, self.holder):
+            if hasattr(part, "register"):
+                part.register(table)
+        table.create(names["sym"])
+        self.signals.bind(table)
+        for part in (self.controller, self.holder):
+            if hasattr(part, "bind"):
+                part.bind(table)
+        self.state = RunStateMachine(on_change=self._publish_state)
+        self._publish_state(self.state.state)
+        meta = dict(meta or {}, period_s=cfg.period_s, paced=cfg.paced)
+        self.ring = TraceRing.create(names["ring"], table, cfg.ring_capacity, cfg.period_s, meta)
+        self.trigger = Trigger(table, cfg.capture_rows, names["cap"])
+        self.commands = LoopCommands(names["cmd"])
+        self.params = ParamSchedule(table, getattr(self.controller, "validate", None))
+        self.pacer = Pacer(cfg.period_s, cfg.paced, cfg.spin_s)
+        self.duration_ticks = (None if cfg.duration_s is None
+                               else max(1, round(cfg.duration_s / cfg.period_s)))
+        self._zero = np.zeros((2, 2))
+        self._stop = False
+        self._start = False
+        self._m = None
+        self.realtime_report = RealtimeReport()
+        self.configure_report: dict = {}
+        self.result: LoopResult | None = None
+
+    # -- symbols of the loop itself ---------------------------------------------------------
+    def _register_loop_symbols(self, t: SymbolTable):
+        self._i_tick = t.add("loop.tick", description="tick number of the run")
+        self._i_t = t.add("loop.t", "s", description="nominal time of the tick, k T")
+        self._i_state = t.add("loop.state", description="run state code (hil.loop.states)")
+        self._i_compute = t.add("loop.compute_us", "us", description="compute time, last tick")
+        self._i_late = t.add("loop.lateness_us", "us", description="start lateness, this tick")
+        self._i_nlate = t.add("loop.late_ticks", description="ticks flagged late so far")
+        self._i_nover = t.add("loop.overruns", description="ticks whose compute exceeded T")
+        self._i_held = t.add("loop.held", description="1 while held")
+
+    def _publish_state(self, state: RunState):
+        if self.table.values is not None:
+            self.table.values[self._i_state] = int(state)
+
+    def client(self):
+        """A command client on this loop's channel (in-process use)."""
+        return self.commands.client()
+
+    # -- configuring: idle -> configuring -> armed ------------------------------------------
+    def configure(self) -> dict:
+        """Drive set-up and read-back, counters cleared at the zero offsets, accelerometer
+        bias calibration, enable, the move to the controller's start pose; then armed."""
+        self.state.move(RunState.CONFIGURING, reason="configure")
+        report = self.configure_report
+        io = self.io
+        try:
+            if hasattr(io, "configure"):
+                report["drives"] = {str(k): v for k, v in io.configure().items()}
+            self._m = io.start() if hasattr(io, "start") else io.read()
+            if hasattr(io, "calibrate_accelerometers"):
+                bias = io.calibrate_accelerometers(self.config.calibrate_ticks)
+                report["accel_bias"] = {str(k): float(v) for k, v in bias.items()}
+            if hasattr(io, "enable"):
+                io.enable()
+            pose = getattr(self.controller, "start_pose", None)
+            if pose is not None:
+                report["start_move"] = self._move_to(np.asarray(pose, dtype=np.float64))
+        except Exception as exc:  # any failure of the set-up faults the run
+            self._safe_zero()
+            self.state.fault(f"configuring failed: {type(exc).__name__}: {exc}")
+            return report
+        self.state.move(RunState.ARMED, reason="configured")
+        return report
+
+    def _move_to(self, pose: np.ndarray) -> dict:
+        if self.holder is None:
+            raise RuntimeError("a start pose needs a pose holder (joint PD)")
+        cfg = self.config
+        m = self.io.read()
+        n_move = max(1, round(cfg.start_move_s / cfg.period_s))
+        n_total = n_move + round(cfg.start_settle_s / cfg.period_s)
+        self.holder.plan_move(m.q, pose, n_move)
+        self.pacer.start()
+        for k in range(n_total):
+            self.pacer.wait(k)
+            m = self.io.read()
+            tau, status = self.holder.step(k, m)
+            if status != Status.OK or torque_reason(tau):
+                raise RuntimeError(f"pose holder stopped at tick {k}: "
+                                   f"{getattr(self.holder, 'fault_reason', '') or status}")
+            self.io.write(tau)
+        err = float(np.max(np.abs(self.io.read().q - pose)))
+        if err > cfg.start_tolerance_rad:
+            raise RuntimeError(f"start pose not reached: error {err:.4f} rad > "
+                               f"{cfg.start_tolerance_rad} rad after {n_total} ticks")
+        return {"ticks": n_total, "error_rad": err}
+
+    # -- the run ------------------------------------------------------------------------------
+    def run(self) -> LoopResult:
+        """Configure if idle, wait for start if asked, run the ticks, stop or fault safely."""
+        if self.state.state is RunState.IDLE:
+            self.configure()
+        if self.state.state is RunState.ARMED and self.config.wait_for_start_s is not None:
+            self._wait_for_start()
+        if self.state.state is not RunState.ARMED:
+            return self._finish(0, [0, 0, 0.0, 0.0])
+        rt = Realtime(self.config.realtime) if self.config.realtime else None
+        if rt is not None:
+            self.realtime_report = rt.apply()
+        try:
+            self._warmup()
+            with RunGuard():
+                self.state.move(RunState.RUNNING, 0, "start")
+                tick, stats = self._ticks()
+        finally:
+            if rt is not None:
+                rt.restore()
+        return self._finish(tick, stats)
+
+    def _wait_for_start(self):
+        end = time.monotonic() + self.config.wait_for_start_s
+        while self.state.state is RunState.ARMED and not self._start:
+            if self.commands.pending():
+                self._poll(-1)
+            elif time.monotonic() > end:
+                self.state.fault(f"no start command within {self.config.wait_for_start_s} s")
+            else:
+                time.sleep(0.001)
+
+    def _warmup(self):
+        m = self.io.read()
+        for part in (self.controller, self.holder):
+            if hasattr(part, "warmup"):
+                part.warmup(m)
+        self.ring.prefault()
+        for _ in range(3):
+            self.signals.publish(m)
+            self.signals.check(m)
+            torque_reason(self._zero)
+            self.signals.publish_tau(self._zero)
+        self.signals.publish_tau(self._zero)
+
+    def _ticks(self):
+        cfg = self.config
+        io, ctrl, holder = self.io, self.controller, self.holder
+        sig, ring, trig, cmds, params = self.signals, self.ring, self.trigger, self.commands, \
+            self.params
+        values = self.table.values
+        pacer = self.pacer
+        period_ns = pacer.period_ns
+        period_s = cfg.period_s
+        tol_ns = round((cfg.late_tolerance_s if cfg.late_tolerance_s is not None
+                        else period_s / 10) * 1e9)
+        max_late = cfg.max_late_in_row
+        duration = self.duration_ticks
+        i_tick, i_t, i_comp, i_late = self._i_tick, self._i_t, self._i_compute, self._i_late
+        i_nlate, i_nover, i_held = self._i_nlate, self._i_nover, self._i_held
+        clock = time.perf_counter_ns
+        zero = self._zero
+        n_late = n_over = late_row = 0
+        max_c = sum_c = 0
+        tick = 0
+        reason = None
+        status = Status.OK
+        pacer.start(delay_s=2 * cfg.spin_s)
+        while True:
+            lateness = pacer.wait(tick)
+            t_start = clock()
+            if params.busy:
+                params.apply_due(tick)
+                if params.events:
+                    self._send_events()
+            held = self.state.state is RunState.HELD
+            try:
+                m = io.read()
+                self._m = m
+                sig.publish(m)
+                reason = sig.check(m)
+                if reason is not None:
+                    status = Status.SENSOR
+                else:
+                    tau, status = (holder if held else ctrl).step(tick, m)
+                    if status != Status.OK:
+                        reason = (getattr(holder if held else ctrl, "fault_reason", "")
+                                  or Status(status).name.lower())
+                    else:
+                        reason = torque_reason(tau)
+                        if reason is not None:
+                            status = Status.FAULT
+            except Exception as exc:  # a failure in a tick becomes a fault, never escapes
+                status, reason = Status.FAULT, f"{type(exc).__name__} in tick: {exc}"
+            if status != Status.OK:
+                tau = zero
+            try:
+                io.write(tau)
+            except Exception as exc:
+                if status == Status.OK or status == Status.FINISHED:
+                    status, reason = Status.FAULT, f"write failed: {type(exc).__name__}: {exc}"
+            sig.publish_tau(tau)
+            values[i_tick] = tick
+            values[i_t] = tick * period_s
+            values[i_late] = lateness * 1e-3
+            values[i_held] = held
+            compute = clock() - t_start
+            flags = 0
+            if lateness > tol_ns:
+                flags = FLAG_LATE
+                n_late += 1
+                late_row += 1
+            else:
+                late_row = 0
+            if compute > period_ns:
+                flags |= FLAG_OVERRUN
+                n_over += 1
+            if held:
+                flags |= FLAG_HELD
+            values[i_nlate] = n_late
+            values[i_nover] = n_over
+            ring.publish(tick, tick * period_s, compute * 1e-3, lateness * 1e-3, flags, values)
+            values[i_comp] = compute * 1e-3
+            if compute > max_c:
+                max_c = compute
+            sum_c += compute
+            trig.evaluate(tick, values)
+            if cmds.pending():
+                self._poll(tick)
+            if status != Status.OK:
+                break
+            if max_late and late_row >= max_late:
+                status, reason = Status.FAULT, f"{late_row} ticks late in a row"
+                break
+            tick += 1
+            if self._stop or (duration is not None and tick >= duration):
+                tick -= 1
+                break
+        self._end_status, self._end_reason = status, reason
+        return tick, [n_late, n_over, max_c * 1e-3, sum_c * 1e-3 / (tick + 1)]
+
+    # -- commands (between ticks, only when one is waiting) ----------------------------------
+    def _poll(self, tick: int):
+        while (msg := self.commands.take()) is not None:
+            try:
+                reply = self._command(msg, tick)
+            except IllegalTransition as exc:
+                reply = {"ok": False, "reason": str(exc)}
+            except Exception as exc:  # a bad command is refused, the loop goes on
+                reply = {"ok": False, "reason": f"{type(exc).__name__}: {exc}"}
+            reply.update(id=msg.get("id"), op=msg.get("op"), tick=tick,
+                         state=self.state.state.label)
+            self.commands.reply(reply)
+        self._send_events()
+
+    def _command(self, msg: dict, tick: int) -> dict:
+        op = msg.get("op")
+        sm = self.state
+        if op == "params":
+            group = group_from_message(msg)
+            if sm.state not in (RunState.ARMED, RunState.RUNNING, RunState.HELD):
+                return {"ok": False, "reason": f"parameters cannot change while "
+                                               f"{sm.state.label}"}
+            reason = self.params.submit(group, tick)
+            return {"ok": reason is None, "reason": reason or "", "at_tick": group.at_tick}
+        if op == "hold":
+            if self.holder is None:
+                return {"ok": False, "reason": "hold needs a pose holder (joint PD)"}
+            sm.move(RunState.HELD, tick, "hold command")
+            self.holder.hold_at(self._m.q)
+            if hasattr(self.controller, "on_hold"):
+                self.controller.on_hold(tick, self._m)
+            return {"ok": True}
+        if op == "resume":
+            sm.move(RunState.RUNNING, tick, "resume command")
+            if hasattr(self.controller, "on_resume"):
+                self.controller.on_resume(tick, self._m)
+            return {"ok": True}
+        if op == "start":
+            if sm.state is not RunState.ARMED:
+                raise IllegalTransition(sm.state, RunState.RUNNING)
+            self._start = True
+            return {"ok": True}
+        if op == "stop":
+            if not sm.can(RunState.STOPPING):
+                raise IllegalTransition(sm.state, RunState.STOPPING)
+            self._stop = True
+            if sm.state is RunState.ARMED:
+                sm.move(RunState.STOPPING, tick, "stop command")
+            return {"ok": True}
+        if op == "trigger_arm":
+            reason = self.trigger.arm(TriggerConfig.from_dict(msg.get("config", {})))
+            return {"ok": reason is None, "reason": reason or ""}
+        if op == "trigger_force":
+            self.trigger.force()
+            return {"ok": True}
+        if op == "trigger_disarm":
+            self.trigger.disarm()
+            return {"ok": True}
+        return {"ok": False, "reason": f"unknown command {op!r}"}
+
+    def _send_events(self):
+        events, self.params.events = self.params.events, []
+        for e in events:
+            self.commands.reply(e)
+
+    # -- the end ---------------------------------------------------------------------------
+    def _finish(self, tick: int, stats) -> LoopResult:
+        sm = self.state
+        status = getattr(self, "_end_status", Status.OK)
+        reason = getattr(self, "_end_reason", None)
+        if sm.state in (RunState.RUNNING, RunState.HELD, RunState.ARMED, RunState.STOPPING):
+            if status not in (Status.OK, Status.FINISHED):
+                sm.fault(reason or Status(status).name.lower(), tick)
+                self._safe_zero()
+            else:
+                if sm.state is not RunState.STOPPING:
+                    sm.move(RunState.STOPPING, tick,
+                            "finished" if status == Status.FINISHED else "stop")
+                err = self._safe_zero()
+                if err:
+                    sm.fault(err, tick)
+                else:
+                    sm.move(RunState.DONE, tick, "stopped")
+        self.ring.close_writer()
+        n_late, n_over, max_c, mean_c = stats
+        self.result = LoopResult(
+            state=sm.state.label, ticks=self.ring.head, fault_reason=sm.fault_reason,
+            fault_tick=sm.fault_tick, late_ticks=n_late, overruns=n_over,
+            max_compute_us=float(max_c), mean_compute_us=float(mean_c),
+            param_log=[asdict(c) for c in self.params.log],
+            transitions=[{"tick": t.tick, "from": t.source.label, "to": t.target.label,
+                          "reason": t.reason} for t in sm.history],
+            realtime=self.realtime_report.to_dict(), configure=self.configure_report)
+        self.commands.reply({"event": "ended", "state": sm.state.label, "ticks": self.ring.head,
+                             "fault_reason": sm.fault_reason, "fault_tick": sm.fault_tick})
+        return self.result
+
+    def _safe_zero(self) -> str | None:
+        """Zero torque and servo off; the reason if that failed."""
+        try:
+            if hasattr(self.io, "disable"):
+                self.io.disable()
+            else:
+                self.io.write(self._zero)
+        except Exception as exc:  # report it; the board's watchdog still drops torque
+            return f"zero torque failed: {type(exc).__name__}: {exc}"
+        return None
+
+    def close(self, unlink: bool = False):
+        """Release the rig and this process's mappings; `unlink` removes the segments too."""
+        if self._parts.close is not None:
+            self._parts.close()
+        for part in (self.ring, self.trigger, self.commands):
+            if unlink:
+                part.unlink()
+            part.close()
+        if unlink:
+            self.table.unlink()
+        self.table.close()
+

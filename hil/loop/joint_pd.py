@@ -1,0 +1,199 @@
+"""The joint PD of appendix C as a loop controller, and the pose holder the loop uses while
+configuring (the move to the start pose) and while held.
+
+`JointPdController` is the demonstration of how a controller plugs into the loop: its gains and
+target are writable symbols (live parameters), its velocity estimate a read-only one, and its
+validator refuses gains that are not positive (diagonal K, B positive definite). The torque is
+hil.control.pd's law, computed in place so a tick allocates nothing.
+"""
+
+import math
+
+import numpy as np
+
+from drivers.rig import RigDescription
+from hil.control.pd import JointPD
+from hil.loop.core import LoopParts, Status
+from hil.loop.params import Candidate
+from hil.loop.symbols import SymbolTable, arm_joint_names
+from hil.model import ArmModel
+from hil.velocity import BackwardDifference
+
+K_MAX = 1e5  # N m/rad
+B_MAX = 1e4  # N m s/rad
+
+
+def design_gains(zeta: float = 0.9, settling_time: float = 0.25,
+                 model: ArmModel | None = None) -> JointPD:
+    """Appendix C gains from the model's worst-case diagonal inertia (as hil.demo does)."""
+    j = np.array([(model or ArmModel()).worst_case_joint_inertia()] * 2)
+    return JointPD.design(j, zeta, settling_time)
+
+
+def pd_torque_into(k, b, q, qd, q_d, out, scratch):
+    """out = K (q_d - q) - B qd, element-wise, N m (hil.control.pd.pd_torque with qd_d = 0)."""
+    np.subtract(q_d, q, out=scratch)
+    np.multiply(k, scratch, out=out)
+    np.multiply(b, qd, out=scratch)
+    out -= scratch
+    return out
+
+
+class PoseHold:
+    """Joint PD on a pose: `hold_at(q)` holds it, `plan_move(q0, q1, n)` goes there along a
+    cosine profile over n ticks first. Its gains are fixed at construction."""
+
+    fault_reason = ""
+
+    def __init__(self, pd: JointPD, period_s: float):
+        self.k = np.array(pd.k, dtype=np.float64)
+        self.b = np.array(pd.b, dtype=np.float64)
+        self.period_s = period_s
+        self._vel = BackwardDifference(period_s)
+        self.target = np.zeros((2, 2))
+        self._q0 = np.zeros((2, 2))
+        self._dq = np.zeros((2, 2))
+        self._n = 0
+        self._k0 = 0
+        self.tau = np.zeros((2, 2))
+        self._scratch = np.zeros((2, 2))
+
+    def register(self, table: SymbolTable):
+        self._slot = table.add_array(arm_joint_names("q", "hold."), (2, 2), unit="rad",
+                                     description="pose held by the joint PD")
+
+    def bind(self, table: SymbolTable):
+        self.target = table.view(self._slot)
+
+    def hold_at(self, q):
+        self.target[...] = q
+        self._n = 0
+        self._vel = BackwardDifference(self.period_s)
+
+    def plan_move(self, q0, q1, n_ticks: int, first_tick: int = 0):
+        self._q0[...] = q0
+        self._dq[...] = np.asarray(q1) - np.asarray(q0)
+        self.target[...] = q0
+        self._n, self._k0 = int(n_ticks), first_tick
+        self._vel = BackwardDifference(self.period_s)
+
+    def step(self, tick: int, m):
+        if self._n:
+            s = min(1.0, (tick - self._k0 + 1) / self._n)
+            np.multiply(self._dq, 0.5 - 0.5 * math.cos(math.pi * s), out=self.target)
+            self.target += self._q0
+        qd = self._vel.update(m.q)
+        return pd_torque_into(self.k, self.b, m.q, qd, self.target, self.tau,
+                              self._scratch), Status.OK
+
+
+class JointPdController:
+    """PD on every joint towards `pd.{arm}.q_d{j}`; K, B, q_d and `pd.max_error` are live."""
+
+    def __init__(self, pd: JointPD, period_s: float, target=None, start_pose=None,
+                 max_error_rad: float = 1.0):
+        self._pd = pd
+        self.period_s = period_s
+        self._target0 = None if target is None else np.asarray(target, dtype=np.float64)
+        self.start_pose = start_pose
+        self._max_error0 = float(max_error_rad)
+        self._vel = BackwardDifference(period_s)
+        self.tau = np.zeros((2, 2))
+        self._scratch = np.zeros((2, 2))
+        self.fault_reason = ""
+
+    def register(self, table: SymbolTable):
+        pose = self._target0 if self._target0 is not None else 0.0
+        self._slots = {
+            "K": table.add_array(arm_joint_names("K", "pd."), (2, 2), initial=self._pd.k,
+                                 unit="N m/rad", lo=0.0, hi=K_MAX, writable=True,
+                                 description="joint PD stiffness"),
+            "B": table.add_array(arm_joint_names("B", "pd."), (2, 2), initial=self._pd.b,
+                                 unit="N m s/rad", lo=0.0, hi=B_MAX, writable=True,
+                                 description="joint PD damping"),
+            "q_d": table.add_array(arm_joint_names("q_d", "pd."), (2, 2), initial=pose,
+                                   unit="rad", lo=-2 * math.pi, hi=2 * math.pi, writable=True,
+                                   description="joint PD target"),
+            "qd": table.add_array(arm_joint_names("qd"), (2, 2), unit="rad/s",
+                                  description="joint velocity, backward difference"),
+        }
+        self._i_max = table.add("pd.max_error", "rad", 0.0, 10.0, writable=True,
+                                initial=self._max_error0,
+                                description="fault when a joint is further than this from q_d")
+
+    def bind(self, table: SymbolTable):
+        self.table = table
+        self.k, self.b, self.q_d, self.qd = (table.view(self._slots[n])
+                                             for n in ("K", "B", "q_d", "qd"))
+        self._values = table.values
+
+    def validate(self, cand: Candidate) -> str | None:
+        """K and B diagonal positive definite: every gain > 0."""
+        for n in ("K", "B"):
+            g = cand.view(self._slots[n])
+            if not (g > 0).all():
+                a, j = np.argwhere(~(g > 0))[0]
+                name = arm_joint_names(n, "pd.")[2 * a + j]
+                return f"{name} = {g[a, j]:g} must be > 0 ({n} positive definite)"
+        return None
+
+    def warmup(self, m):
+        scratch = np.zeros((2, 2))
+        pd_torque_into(self.k, self.b, m.q, scratch, m.q, np.zeros((2, 2)), scratch)
+
+    def step(self, tick: int, m):
+        if tick == 0 and self._target0 is None:
+            self.q_d[...] = m.q
+        qd = self._vel.update(m.q)
+        np.copyto(self.qd, qd)
+        np.subtract(self.q_d, m.q, out=self._scratch)
+        np.abs(self._scratch, out=self._scratch)
+        worst = self._scratch.max()
+        if worst > self._values[self._i_max]:
+            self.fault_reason = (f"joint error {worst:.4f} rad exceeds pd.max_error "
+                                 f"{self._values[self._i_max]:g} rad")
+            return self.tau, Status.LIMIT
+        return pd_torque_into(self.k, self.b, m.q, qd, self.q_d, self.tau,
+                              self._scratch), Status.OK
+
+    def on_resume(self, tick: int, m):
+        self._vel = BackwardDifference(self.period_s)
+
+
+def lockstep_demo(seed: int = 0, period_s: float = 1e-3, zeta: float = 0.9,
+                  settling_time: float = 0.25, target_offset=None, start_offset=None,
+                  max_error_rad: float = 1.0, noise: bool = True) -> LoopParts:
+    """Factory ("hil.loop.joint_pd:lockstep_demo"): the joint PD on the in-process stand-in,
+    holding the home pose plus `target_offset` ([arm, joint] rad); `start_offset` makes the
+    configure step move there first."""
+    from hil.standin import open_lockstep, standin_config
+
+    rig = RigDescription()
+    io, standin = open_lockstep(rig, standin_config(rig, seed=seed, noise=noise),
+                                period_s=period_s)
+    home = np.array([[rig.joint(a, j).zero_offset_rad for j in (1, 2)]
+                     for a in ("left", "right")])
+    pd = design_gains(zeta, settling_time)
+    start = None if start_offset is None else home + np.asarray(start_offset)
+    target = home + (0.0 if target_offset is None else np.asarray(target_offset))
+    ctrl = JointPdController(pd, period_s, target=target, start_pose=start,
+                             max_error_rad=max_error_rad)
+    return LoopParts(io=io, controller=ctrl, holder=PoseHold(pd, period_s), close=io.close)
+
+
+def free_demo(connection: dict, period_s: float = 1e-3, zeta: float = 0.9,
+              settling_time: float = 0.25, target_offset=None,
+              max_error_rad: float = 1.0) -> LoopParts:
+    """Factory ("hil.loop.joint_pd:free_demo"): the joint PD against the stand-in process or a
+    rig, over the links in `connection` (the JSON line `hil sim` prints)."""
+    from drivers.connect import open_rig_io
+
+    rig = RigDescription.from_dict(connection["rig"]) if connection.get("rig") else \
+        RigDescription()
+    io = open_rig_io(rig, connection)
+    home = np.array([[rig.joint(a, j).zero_offset_rad for j in (1, 2)]
+                     for a in ("left", "right")])
+    pd = design_gains(zeta, settling_time)
+    target = home + (0.0 if target_offset is None else np.asarray(target_offset))
+    ctrl = JointPdController(pd, period_s, target=target, max_error_rad=max_error_rad)
+    return LoopParts(io=io, controller=ctrl, holder=PoseHold(pd, period_s), close=io.close)

@@ -1,0 +1,151 @@
+"""The loop as its own process: spawned (multiprocessing 'spawn') or started as
+`python -m hil.loop.process SPEC.json`; the shared-memory names are handed over as a prefix.
+
+The spec is plain JSON: the factory that builds the rig I/O and the controller in the child
+("module:function" returning a LoopParts, with keyword arguments), the LoopConfig, the prefix,
+and where to write the result. The child creates the segments; the parent attaches to them by
+name once `loop.state` says armed (the table is created first, the state published last).
+The parent owns the segments' lifetime: `cleanup()` unlinks them, after the recorder drained
+the ring, also when the child was killed.
+"""
+
+import importlib
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+from hil.loop import shm
+from hil.loop.commands import CommandClient
+from hil.loop.core import Loop, LoopConfig, LoopParts, segment_names
+from hil.loop.states import RunState
+from hil.loop.symbols import SymbolTable
+
+
+@dataclass
+class LoopSpec:
+    factory: str  # "module:function" -> LoopParts
+    kwargs: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)  # LoopConfig.to_dict()
+    prefix: str = ""
+    result_path: str | None = None
+    meta: dict = field(default_factory=dict)
+
+
+def build_parts(factory: str, kwargs: dict | None = None) -> LoopParts:
+    """Call a "module:function" factory."""
+    module, _, name = factory.partition(":")
+    if not name:
+        raise ValueError(f"factory {factory!r} is not 'module:function'")
+    parts = getattr(importlib.import_module(module), name)(**(kwargs or {}))
+    if not isinstance(parts, LoopParts):
+        raise TypeError(f"{factory} returned {type(parts).__name__}, not LoopParts")
+    return parts
+
+
+def loop_main(spec: dict) -> int:
+    """The child: build, run, write the result; exit code 0 when the run ended done."""
+    s = LoopSpec(**spec)
+    loop = Loop(build_parts(s.factory, s.kwargs), LoopConfig.from_dict(s.config),
+                prefix=s.prefix, meta=s.meta)
+    try:
+        result = loop.run()
+    finally:
+        loop.close(unlink=False)
+    if s.result_path:
+        with open(s.result_path, "w") as f:
+            json.dump(result.to_dict(), f)
+    return 0 if result.state == RunState.DONE.label else 1
+
+
+def _entry(spec: dict):
+    sys.exit(loop_main(spec))
+
+
+class LoopProcess:
+    """The parent's handle on a spawned loop process."""
+
+    def __init__(self, factory: str, kwargs: dict | None = None,
+                 config: LoopConfig | None = None, prefix: str | None = None,
+                 result_path: str | None = None, meta: dict | None = None):
+        self.prefix = prefix or shm.new_prefix()
+        self.spec = LoopSpec(factory, dict(kwargs or {}), (config or LoopConfig()).to_dict(),
+                             self.prefix, result_path, dict(meta or {}))
+        self.names = segment_names(self.prefix)
+        self.symbols: SymbolTable | None = None
+        self._client: CommandClient | None = None
+        self.process = None
+
+    def start(self) -> "LoopProcess":
+        import multiprocessing as mp
+
+        self.process = mp.get_context("spawn").Process(target=_entry, args=(asdict(self.spec),),
+                                                       name="hil-loop")
+        self.process.start()
+        return self
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process else None
+
+    def wait_state(self, states=(RunState.ARMED, RunState.RUNNING), timeout: float = 60.0
+                   ) -> RunState:
+        """Attach to the symbol table and wait until `loop.state` is one of `states` (or a
+        final one); RuntimeError if the process exits first, TimeoutError after `timeout`."""
+        end = time.monotonic() + timeout
+        final = (RunState.DONE, RunState.FAULTED)
+        while True:
+            if self.symbols is None:
+                try:
+                    self.symbols = SymbolTable.attach(self.names["sym"])
+                except (FileNotFoundError, ValueError):
+                    self.symbols = None
+            if self.symbols is not None:
+                state = RunState(int(self.symbols.get("loop.state")))
+                if state in states or state in final:
+                    return state
+            if self.process is not None and not self.process.is_alive():
+                raise RuntimeError(f"loop process exited with code {self.process.exitcode} "
+                                   "before reaching " + "/".join(s.label for s in states))
+            if time.monotonic() > end:
+                raise TimeoutError(f"loop not {'/'.join(s.label for s in states)} after "
+                                   f"{timeout} s")
+            time.sleep(0.01)
+
+    def client(self) -> CommandClient:
+        if self._client is None:
+            self._client = CommandClient(self.names["cmd"])
+        return self._client
+
+    def join(self, timeout: float = 60.0) -> int | None:
+        self.process.join(timeout)
+        return self.process.exitcode
+
+    def kill(self):
+        """SIGKILL the loop (its segments stay: the recorder drains them)."""
+        if self.process is not None and self.process.is_alive():
+            self.process.kill()
+            self.process.join(10)
+
+    def cleanup(self) -> list[str]:
+        """Kill the child if still alive, close this side, unlink every segment of the run."""
+        self.kill()
+        for part in (self._client, self.symbols):
+            if part is not None:
+                part.close()
+        self._client = self.symbols = None
+        return shm.unlink_prefix(self.prefix + "_")
+
+
+def main(argv=None) -> int:
+    """`python -m hil.loop.process SPEC.json`: run one loop from a JSON spec file."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if len(argv) != 1:
+        print("usage: python -m hil.loop.process SPEC.json", file=sys.stderr)
+        return 2
+    with open(argv[0]) as f:
+        return loop_main(json.load(f))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
