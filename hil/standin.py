@@ -1,16 +1,28 @@
 """Starting the software stand-in of the rig: the only place in hil that imports firmware_sim.
 
 The stand-in is wired the way the rig description says the real rig is wired, and it powers
-up at the description's home pose (where the host clears the counters).
+up at the description's home pose (where the host clears the counters). In-process it is
+stepped by the host (lockstep); `open_server` makes it the stand-in process's hardware on
+ptys and a CAN server (`hil sim`).
 """
 
 import dataclasses
+import itertools
+import os
 
+from drivers.bridge import BridgeBoard
+from drivers.cia402 import Cia402Chain
+from drivers.nsk import NskChain
 from drivers.rig import ARMS, RigDescription
 from drivers.rig_io import RigIO
 from drivers.transport import LockstepBoard, LockstepChain
 from firmware_sim.board import AccelWiring, JointWiring, StandIn, StandInConfig
-from firmware_sim.plant import PlantConfig
+from firmware_sim.faults import FAULT_KINDS as FAULT_KINDS  # re-exported for hil.sim
+from firmware_sim.faults import Fault, parse_fault
+from firmware_sim.links import bridge_line, chain_line
+from firmware_sim.plant import PlantConfig, StringPayload
+from firmware_sim.server import LinkConfig as LinkConfig  # re-exported for hil.sim
+from firmware_sim.server import StandInServer
 
 
 def standin_config(rig: RigDescription, plant: PlantConfig | None = None,
@@ -21,7 +33,8 @@ def standin_config(rig: RigDescription, plant: PlantConfig | None = None,
         joints.append(JointWiring(arm=ARMS.index(j.arm), joint=j.joint - 1,
                                   dac_channel=j.dac_channel, counter_channel=j.counter_channel,
                                   counts_per_rev=j.counts_per_rev, axis=j.axis,
-                                  direction=j.direction, origin_counts=0x00F000 + 7919 * k))
+                                  direction=j.direction, origin_counts=0x00F000 + 7919 * k,
+                                  drive=j.drive))
     accels = [AccelWiring(arm=ARMS.index(a.arm), axis=a.axis, adc_channel=a.adc_channel,
                           sensor_type=a.sensor, radius=a.radius_m) for a in rig.accels]
     base = StandInConfig()
@@ -30,12 +43,52 @@ def standin_config(rig: RigDescription, plant: PlantConfig | None = None,
     accels = [dataclasses.replace(a, bias_g=b) for a, b in zip(accels, biases, strict=False)]
     home = tuple(tuple(rig.joint(arm, j).zero_offset_rad for j in (1, 2)) for arm in ARMS)
     plant = dataclasses.replace(plant or PlantConfig(), q0=home)
+    if any(j.drive == "cia402" for j in rig.joints):
+        # The virtual CAN bus is process-wide by channel name: one channel per stand-in.
+        options.setdefault("can_channel", f"standin-{os.getpid()}-{next(_channels)}")
     return dataclasses.replace(base, plant=plant, joints=tuple(joints), accels=tuple(accels),
                                **options)
 
 
+_channels = itertools.count()
+
+
+def plant_config(friction: bool = True, extra_mass_kg=(0.0, 0.0),
+                 payload: tuple[float, float, float] | None = None) -> PlantConfig:
+    """The stand-in's plant from plain values: friction on/off, a point mass (kg) at each
+    end-effector, and an elastic string between the end-effectors given as (stiffness N/m,
+    damping N s/m, rest length m), or None."""
+    return PlantConfig(friction=bool(friction),
+                       extra_mass_kg=(float(extra_mass_kg[0]), float(extra_mass_kg[1])),
+                       payload=None if payload is None else StringPayload(*map(float, payload)))
+
+
 def open_lockstep(rig: RigDescription, config: StandInConfig | None = None,
-                  period_s: float = 1e-3) -> tuple[RigIO, StandIn]:
-    """The rig's drivers on a lockstep transport into a new in-process stand-in."""
+                  period_s: float = 1e-3, wire: bool = False) -> tuple[RigIO, StandIn]:
+    """The rig's drivers on a lockstep transport into a new in-process stand-in.
+
+    wire=False: direct calls (fastest). wire=True: the NSK protocol and the bridge's frames
+    on in-process byte streams, through the same host drivers as the stand-in process and
+    the rig. Joints on CiA-402 drives always go over python-can's virtual bus.
+    """
     standin = StandIn(config or standin_config(rig), period_s=period_s)
-    return RigIO(rig, LockstepBoard(standin), LockstepChain(standin)), standin
+    if wire:
+        board = BridgeBoard(bridge_line(standin))
+        chain = NskChain(chain_line(standin)) if standin.chain is not None else None
+    else:
+        board, chain = LockstepBoard(standin), LockstepChain(standin)
+    nodes = [j.axis for j in rig.joints if j.drive == "cia402"]
+    can = Cia402Chain.open("virtual", standin.config.can_channel, nodes) if nodes else None
+    return RigIO(rig, board, chain, can), standin
+
+
+def open_server(rig: RigDescription, config: StandInConfig | None = None,
+                links: LinkConfig | None = None) -> StandInServer:
+    """A stand-in wired like `rig` on its own links (ptys, CAN server), not yet running."""
+    return StandInServer(config or standin_config(rig), links)
+
+
+def parse_faults(texts) -> tuple[Fault, ...]:
+    """Faults from `KIND@AT[+DURATION][:TARGET][=VALUE]` texts (FAULT_KINDS lists kinds)."""
+    return tuple(parse_fault(t) for t in texts)
+

@@ -1,0 +1,135 @@
+"""Per-tick compute of the controllers for both arms (a benchmark, not a test).
+
+    python bench/bench_control.py [--ticks N]
+
+Each configuration is called once per simulated tick with a fresh state (both arms), timed
+call by call with perf_counter_ns; we print the median and the 99th percentile in us. The
+two-part/three-part ratio is printed twice: for the Python-callable blocks (what the loop
+pays, dominated by the call into compiled code) and for the compiled kernels alone (called
+in a compiled loop, so the arithmetic is all that is timed: the thesis's Table 5-1 claim of
+about 50 % saving is about that arithmetic).
+"""
+
+import argparse
+import gc
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hil.acceleration import SecondDifference  # noqa: E402
+from hil.control.impedance import (  # noqa: E402
+    ThreePartImpedance,
+    TwoPartImpedance,
+    three_part_kernel,
+    two_part_kernel,
+)
+from hil.control.observer import PerturbationObserver  # noqa: E402
+from hil.control.pd import JointPD  # noqa: E402
+from hil.kinematics import rig_kinematics  # noqa: E402
+from hil.model import controller_model  # noqa: E402
+
+
+def states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    q = np.array([[1.9, -1.6], [1.24, 1.6]]) + rng.uniform(-0.4, 0.4, (n, 2, 2))
+    qd = rng.uniform(-3, 3, (n, 2, 2))
+    qdd = rng.uniform(-50, 50, (n, 2, 2))
+    return q, qd, qdd
+
+
+def time_calls(fn, n):
+    """Per-call times (us) of fn(k) for k in range(n), after a warm-up."""
+    for k in range(min(n, 1000)):
+        fn(k)
+    out = np.empty(n)
+    clock = time.perf_counter_ns
+    gc.disable()
+    try:
+        for k in range(n):
+            t0 = clock()
+            fn(k)
+            out[k] = clock() - t0
+    finally:
+        gc.enable()
+    return out / 1e3
+
+
+@njit(cache=True)
+def _kernel_loop(kernel, reps, kin, coef, comp, Minv, K, B, q, qd, x_d, z, tau, qdd_c, x, xd):
+    n = q.shape[0]
+    for r in range(reps):
+        kernel(kin, coef, comp, Minv, K, B, q[r % n], qd[r % n], x_d, z, z, z, tau, qdd_c, x, xd)
+
+
+def kernel_times(pairs, q, qd, x_d, reps=500_000, rounds=7):
+    """Best-of-rounds mean time (us) of one evaluation (both arms) of each (controller,
+    kernel) inside a compiled loop; the kernels take turns so that load on the machine hits
+    them alike."""
+    z = np.zeros((2, 2))
+    args = [(c.kin, c.coef, c.comp, c.Minv, c.K, c.B, q, qd, x_d, z, c.tau, c.qdd_c, c.x, c.xd)
+            for c, _ in pairs]
+    best = [np.inf] * len(pairs)
+    for _ in range(rounds):
+        for i, (_, kernel) in enumerate(pairs):
+            _kernel_loop(kernel, 10, *args[i])
+            t0 = time.perf_counter_ns()
+            _kernel_loop(kernel, reps, *args[i])
+            best[i] = min(best[i], (time.perf_counter_ns() - t0) / reps / 1e3)
+    return best
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=20000)
+    n = parser.parse_args(argv).ticks
+    period = 1e-3
+    kin = rig_kinematics()
+    models = [controller_model("physical")] * 2
+    q, qd, qdd = states(n)
+    x_d = np.array([[-0.30, 0.12], [0.30, 0.12]])
+    M, K, B = 20.0, 1280.0, 320.0
+    pd = JointPD.design(np.array([[0.85, 0.088]] * 2), 0.9, 0.25)
+    q_d = q[0].copy()
+    two = TwoPartImpedance(kin, models, M, K, B)
+    three = ThreePartImpedance(kin, models, M, K, B)
+    obs = PerturbationObserver(models, three.comp, period, 1.0, 20.0, predictor=True)
+    est = SecondDifference(period)
+
+    def stack(k):
+        est.update(q[k])
+        tau = three.update(q[k], est.qd, x_d)
+        tau += obs.update(q[k], est.qdd, three.qdd_c)
+
+    configs = {
+        "joint PD (hil.control.pd, numpy)": lambda k: pd.torque(q[k], qd[k], q_d),
+        "two-part impedance": lambda k: two.update(q[k], qd[k], x_d),
+        "three-part impedance": lambda k: three.update(q[k], qd[k], x_d),
+        "three-part + observer + predictor": lambda k: (
+            three.update(q[k], qd[k], x_d), obs.update(q[k], qdd[k], three.qdd_c)),
+        "  observer + predictor alone": lambda k: obs.update(q[k], qdd[k], three.qdd_c),
+        "  second-difference estimate alone": lambda k: est.update(q[k]),
+        "estimate + three-part + observer + predictor": stack,
+        "(timer overhead: empty call)": lambda k: None,
+    }
+    print(f"per tick, both arms, {n} ticks each (us)")
+    print(f"{'configuration':<48}{'median':>9}{'p99':>9}")
+    med = {}
+    for name, fn in configs.items():
+        t = time_calls(fn, n)
+        med[name] = np.median(t)
+        print(f"{name:<48}{np.median(t):>9.2f}{np.percentile(t, 99):>9.2f}")
+    k2, k3 = kernel_times([(two, two_part_kernel), (three, three_part_kernel)], q, qd, x_d)
+    print(f"\ntwo-part / three-part, Python-callable blocks (medians): "
+          f"{med['two-part impedance'] / med['three-part impedance']:.2f}")
+    print(f"compiled kernels alone: two-part {k2 * 1e3:.0f} ns, three-part {k3 * 1e3:.0f} ns, "
+          f"ratio {k2 / k3:.2f} (Table 5-1 counts 24 (or 14 simplified) operations against 11)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

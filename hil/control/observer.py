@@ -1,0 +1,121 @@
+"""The acceleration perturbation observer of the three-part impedance controller (5.3).
+
+Eq. 5-50 estimates the perturbation as the acceleration the last command should have made
+on the model minus the acceleration the arm really had,
+
+    Delta qdd(t-1) = M^-1(q) tau(t-1) - qdd(t-1),
+
+and eq. 5-53 adds it to the next command, tau = M(q) (qdd_c + Delta qdd). With any
+model-based compensation terms switched on as well (5.3.3.2 test 5) only the inertial share
+of the torque belongs in that difference, and M^-1 of the inertial share is exactly the
+acceleration the command intended, a = qdd_c + g Delta qdd. So the observer works in
+accelerations, as 5.3.1 writes it,
+
+    d(k)       = a_lagged - qdd_meas,          a(k) = qdd_c(k) + g Delta(k),
+    Delta(k)   = Butterworth(d)(k)  [optional: Adams-Moulton one step ahead, 5.4],
+    tau_obs(k) = M_s(q) g Delta(k),
+
+which equals eq. 5-50 whenever the observer's inertia is the decoupling's. M_s is the
+model's *symmetric* inertia (hil.model: physical, or the identified rows symmetrised) or,
+with inertia compensation off, the symmetric constant part. g in [0, 1] is the share of the
+observer signal used (5.4.1 tests 3-6: "only a partial feedback signal").
+
+Timing. `qdd_meas` is the joint-acceleration estimate at this tick and `lag` says which
+commands it reflects: a second difference (q(k) - 2 q(k-1) + q(k-2)) / T^2 of held-torque
+motion is the mean acceleration of the last two periods, so it is paired with
+(a(k-1) + a(k-2)) / 2 (lag = 1.5); an estimate of the last period alone uses a(k-1)
+(lag = 1). The thesis pairs tau(t-1) with qdd(t-1); the half tick matters little at 1 ms.
+"""
+
+import numpy as np
+from numba import njit
+
+from hil.control.impedance import COMP_INERTIA
+from hil.control.predictor import HISTORY, am_predict_correct, push_history
+from hil.filters import biquad_step, butterworth2
+from hil.model import constant_mass_matrix, mass_matrix_sym
+
+# Weights of a(k-1), a(k-2) for the estimate's lag (ticks).
+LAG_WEIGHTS = {1.0: (1.0, 0.0), 1.5: (0.5, 0.5)}
+
+
+@njit(cache=True, error_model="numpy")
+def observer_inertia(c, inertia_on, q2):
+    """Symmetric (m11, m12, m22) the observer converts accelerations to torques with."""
+    if inertia_on:
+        return mass_matrix_sym(c, q2)
+    m11, m12, m21, m22 = constant_mass_matrix(c)
+    return m11, 0.5 * (m12 + m21), m22
+
+
+@njit(cache=True, error_model="numpy")
+def observer_kernel(coef, comp, q, qdd_meas, qdd_c, weights, gain, filt, filt_state,
+                    predict, hist, a_prev, d, delta, delta_used, tau_obs):
+    """One tick of the observer for both arms, state in place.
+
+    coef 2xN, comp (3,), q, qdd_meas, qdd_c 2x2; weights (w1, w2) of a(k-1), a(k-2); gain g;
+    filt (b1, b2, b3, a2, a3) or an empty array for no filter, filt_state 4x4; predict
+    (bool), hist 4 x HISTORY; a_prev 2x2x2 (a(k-1), a(k-2)). Outputs: d (raw), delta
+    (filtered), delta_used (g times the filtered or predicted value), rad/s^2, tau_obs N m.
+    """
+    inertia_on = comp[COMP_INERTIA] != 0.0
+    for a in range(2):
+        for j in range(2):
+            i = 2 * a + j
+            d[a, j] = weights[0] * a_prev[0, a, j] + weights[1] * a_prev[1, a, j] \
+                - qdd_meas[a, j]
+            y = biquad_step(filt, filt_state[i], d[a, j]) if filt.shape[0] else d[a, j]
+            delta[a, j] = y
+            if predict:
+                push_history(hist[i], y)
+                y = am_predict_correct(hist[i])
+            delta_used[a, j] = gain * y
+        m11, m12, m22 = observer_inertia(coef[a], inertia_on, q[a, 1])
+        tau_obs[a, 0] = m11 * delta_used[a, 0] + m12 * delta_used[a, 1]
+        tau_obs[a, 1] = m12 * delta_used[a, 0] + m22 * delta_used[a, 1]
+        for j in range(2):
+            a_prev[1, a, j] = a_prev[0, a, j]
+            a_prev[0, a, j] = qdd_c[a, j] + delta_used[a, j]
+
+
+class PerturbationObserver:
+    """The observer for both arms (module docstring); state in preallocated arrays.
+
+    models: one DynamicModel per arm (the controller's); compensation: the impedance
+    controller's switch vector `comp` (its inertia switch picks the observer's inertia);
+    gain g in [0, 1]; filter_hz: Butterworth cut-off on the observer signal (None: none);
+    predictor: the Adams-Moulton predictor-corrector (5.4); lag: of the acceleration
+    estimate, 1 or 1.5 ticks.
+    """
+
+    def __init__(self, models, comp, period_s: float, gain: float = 1.0,
+                 filter_hz: float | None = 20.0, predictor: bool = False, lag: float = 1.5):
+        if not 0.0 <= gain <= 1.0:
+            raise ValueError(f"observer gain must be in [0, 1], got {gain}")
+        if lag not in LAG_WEIGHTS:
+            raise ValueError(f"lag must be one of {sorted(LAG_WEIGHTS)} ticks, got {lag}")
+        self.coef = np.stack([np.asarray(m.coefficients, dtype=np.float64) for m in models])
+        self.comp = np.asarray(comp, dtype=np.float64)
+        self.gain = float(gain)
+        self.weights = np.array(LAG_WEIGHTS[lag])
+        self.filt = (np.array(butterworth2(filter_hz, period_s)) if filter_hz
+                     else np.zeros(0))
+        self.filt_state = np.zeros((4, 4))
+        self.predictor = bool(predictor)
+        self.hist = np.zeros((4, HISTORY))
+        self.a_prev = np.zeros((2, 2, 2))
+        self.d = np.zeros((2, 2))
+        self.delta = np.zeros((2, 2))
+        self.delta_used = np.zeros((2, 2))
+        self.tau = np.zeros((2, 2))
+
+    def update(self, q, qdd_meas, qdd_c) -> np.ndarray:
+        """Observer torque (N m, [arm, joint]) to add to the controller's for this tick.
+
+        q: measured angles; qdd_meas: joint-acceleration estimate (see `lag`); qdd_c: the
+        controller's commanded joint acceleration of this tick (rad/s^2).
+        """
+        observer_kernel(self.coef, self.comp, q, qdd_meas, qdd_c, self.weights, self.gain,
+                        self.filt, self.filt_state, self.predictor, self.hist, self.a_prev,
+                        self.d, self.delta, self.delta_used, self.tau)
+        return self.tau

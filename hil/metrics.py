@@ -1,0 +1,100 @@
+"""What a run is judged by (thesis ch. 5: "a straight line trajectory is a desired
+trajectory"): per arm and phase, the final error, whether the target was reached, the
+largest distance of the path from the straight segment between the phase's initial
+position and its target, the peak speed, and the largest distance from the reference
+impedance response (eq. 5-7 with no external force, from the phase's initial state).
+"""
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+
+def segment_distance(points: np.ndarray, a, b) -> np.ndarray:
+    """Distance (m) of each row of points (n x 2) from the segment a-b."""
+    a = np.asarray(a, dtype=np.float64)
+    d = np.asarray(b, dtype=np.float64) - a
+    rel = np.asarray(points, dtype=np.float64) - a
+    den = float(d @ d)
+    s = np.zeros(len(rel)) if den == 0.0 else np.clip(rel @ d / den, 0.0, 1.0)
+    return np.linalg.norm(rel - s[:, None] * d[None, :], axis=1)
+
+
+def reference_response(x0, v0, target, Km, Bm, t) -> np.ndarray:
+    """Positions (n x 2, m) of the linear impedance Xdd = Km (X_d - X) - Bm Xd (eq. 5-24
+    with F_ext = 0, Km = M^-1 K, Bm = M^-1 B) from x0, v0 at t[0], at the times t."""
+    A = np.zeros((4, 4))
+    A[:2, 2:] = np.eye(2)
+    A[2:, :2] = -np.asarray(Km)
+    A[2:, 2:] = -np.asarray(Bm)
+    target = np.asarray(target, dtype=np.float64)
+    z = np.concatenate([np.asarray(x0, dtype=np.float64) - target, v0])
+    out = np.empty((len(t), 2))
+    if len(t) == 0:
+        return out
+    step = expm(A * (t[1] - t[0])) if len(t) > 1 else np.eye(4)
+    for k in range(len(t)):
+        out[k] = z[:2] + target
+        z = step @ z
+    return out
+
+
+def phase_metrics(t, x, xd, start, target, tolerance_m, Km=None, Bm=None, v0=None) -> dict:
+    """Metrics of one arm over one phase: t (n), x, xd (n x 2) from the phase's first tick."""
+    err = np.linalg.norm(x - np.asarray(target)[None, :], axis=1)
+    inside = err <= tolerance_m
+    # Reached: within tolerance at the end; reach time: from when it stayed inside.
+    reached = bool(inside[-1])
+    outside = np.nonzero(~inside)[0]
+    reach_time = (None if not reached else
+                  float(t[outside[-1] + 1] - t[0]) if outside.size else 0.0)
+    out = {
+        "start": [float(v) for v in start],
+        "target": [float(v) for v in target],
+        "length_m": float(math.dist(start, target)),
+        "final_error_m": float(err[-1]),
+        "reached": reached,
+        "reach_time_s": reach_time,
+        "path_deviation_m": float(segment_distance(x, start, target).max()),
+        "peak_speed_mps": float(np.linalg.norm(xd, axis=1).max()),
+        "tracking_error_m": None,
+    }
+    if Km is not None:
+        ref = reference_response(start, np.zeros(2) if v0 is None else v0, target, Km, Bm, t)
+        out["tracking_error_m"] = float(np.linalg.norm(x - ref, axis=1).max())
+    return out
+
+
+def evaluate_expectations(expect: dict, summary: dict, keys: dict) -> list[dict]:
+    """Each `[expect]` entry against the summary: a list of {key, metric, limit, value,
+    passed}. keys maps an expect key to (metric, "max" | "min" | "equal"). Arm metrics take
+    the worst value over every arm and phase that had a target; `saturated_ticks` and
+    `fault` are run-wide."""
+    results = []
+    for key, limit in expect.items():
+        metric, kind = keys[key]
+        if metric in ("saturated_ticks", "fault"):
+            value = summary[metric]
+            if metric == "fault":
+                value = False if value is None else value["reason"]
+        else:
+            values = [m[metric] for phase in summary["phases"] for m in phase["arms"].values()]
+            values = [v for v in values if v is not None]
+            if not values:
+                value = None
+            elif kind == "equal":
+                value = all(values) if limit is True else any(values)
+            else:
+                value = max(values) if kind == "max" else min(values)
+        if value is None:
+            passed = False
+        elif kind == "max":
+            passed = value <= limit
+        elif kind == "min":
+            passed = value >= limit
+        else:
+            passed = value == limit
+        results.append({"key": key, "metric": metric, "limit": limit, "value": value,
+                        "passed": bool(passed)})
+    return results
