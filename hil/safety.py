@@ -38,7 +38,11 @@ class SafetyLimits:
     q_min: tuple = ((-0.5, -2.8), (-0.5, -2.8))  # rad, CHOSEN soft limits
     q_max: tuple = ((math.pi + 0.5, 2.8), (math.pi + 0.5, 2.8))
     workspace: tuple = (-0.65, 0.65, -0.45, 0.55)  # x_min, x_max, y_min, y_max (m)
-    min_arm_clearance_m: float = 0.01
+    min_arm_clearance_m: float = 0.0  # the links' outlines may not touch
+    # Point obstacles are virtual in the thesis's simulations ("only the end-effector and
+    # payload had been protected", 5.2.2): link clearance is reported, and a fault only when
+    # asked for (a real obstacle on a rig).
+    obstacle_fault: bool = False
     min_obstacle_clearance_m: float = 0.0
     max_lost_frames: int = 5  # consecutive ticks without a fresh frame
     # This VM loses the CPU for up to ~25 ms: 100 ms does not trip in tests. A real rig at
@@ -125,7 +129,8 @@ class SafetyMonitor:
         if len(self._obstacles):
             obstacle_clearance(self._g, self._bases, q, self._obstacles, self._seg, self._clear)
             k = int(np.argmin(self._clear))
-            if self._clear[k] < self.limits.min_obstacle_clearance_m:
+            if self.limits.obstacle_fault and \
+                    self._clear[k] < self.limits.min_obstacle_clearance_m:
                 return "obstacle_collision", (f"obstacle {k}: clearance "
                                               f"{self._clear[k] * 1000:.1f} mm")
         return None

@@ -88,10 +88,14 @@ def test_arm_collision_from_the_physical_links():
 
 
 def test_obstacle_collision():
-    mon = SafetyMonitor(SafetyLimits(), BASES, obstacles=[(0.0, 0.6, 0.01),
-                                                          (*ee_of(HOME)[0], 0.005)])
+    obstacles = [(0.0, 0.6, 0.01), (*ee_of(HOME)[0], 0.005)]
+    mon = SafetyMonitor(SafetyLimits(obstacle_fault=True), BASES, obstacles=obstacles)
     reason, detail = check(mon)
     assert reason == "obstacle_collision" and detail.startswith("obstacle 1")
+    # By default the clearance is only reported (the thesis's obstacles are virtual).
+    mon = SafetyMonitor(SafetyLimits(), BASES, obstacles=obstacles)
+    assert check(mon) is None
+    assert mon.obstacle_clearance_m[1] < 0 < mon.obstacle_clearance_m[0]
 
 
 def test_drive_alarm_and_estop_bits():
