@@ -82,7 +82,7 @@ def test_workspace_limit():
 
 def test_arm_collision_from_the_physical_links():
     q = HOME.copy()
-    q[1] = (3.0, 0.3)  # Right arm swung across to the Left arm: its tip by the Left link 1
+    q[1] = (3.1, 0.3)  # Right arm swung across: its tip over the Left arm's link 1
     reason, detail = check(monitor(), m=healthy(q))
     assert reason == "arm_collision"
 
