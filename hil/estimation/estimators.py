@@ -1,0 +1,308 @@
+"""The estimator bank: all four joint-acceleration estimators of 5.5.3.1 in the same tick
+(second difference, accelerometers, EKF-K, EKF-D), one of them feeding the observer and the
+others only logged, as the thesis's comparison program did; optionally the online
+identification. Every estimate is a named signal in one float64 block (`values`, which may
+be a view into the loop's shared memory).
+
+Per tick, after reading the measurement and before the controller:
+
+    bank.step(q, accel, tau_applied)   # tau_applied: torque over the period just ended
+    bank.qdd, bank.qdd_pred            # [arm, joint] views: the observer's input and the
+                                       # EKF's one-step prediction (5.5.3.4)
+
+Signals (arm = left/right, j = 1/2): est.<method>.<arm>.qdd<j> for the four methods,
+est.ekf_k|ekf_d.<arm>.q<j>, .qd<j>, .qdd<j>_pred, .nis; est.<arm>.qdd<j> and
+est.<arm>.qdd<j>_pred (the feed); ident.<arm>.<j>.phi<i> when identification is on.
+"""
+
+import numpy as np
+from numba import njit
+
+from drivers.rig import ARMS, RigDescription
+from hil.estimation.accel_from_accelerometer import AccelerometerAcceleration, accelerometer_step
+from hil.estimation.ekf_dynamic import EkfDynamic, ekfd_step
+from hil.estimation.ekf_kinematic import EkfKinematic, ekfk_step
+from hil.estimation.identification import (
+    THESIS_FINAL,
+    RegressorIdentifier,
+    identify_step,
+    model_phi,
+)
+from hil.estimation.second_difference import SecondDifference, second_difference_step
+from hil.estimation.settings import FEEDS, EstimationSettings
+from hil.model import ArmModel
+
+PER_JOINT = ("second_difference.qdd", "accelerometer.qdd", "ekf_k.q", "ekf_k.qd", "ekf_k.qdd",
+             "ekf_k.qdd_pred", "ekf_d.q", "ekf_d.qd", "ekf_d.qdd", "ekf_d.qdd_pred", "qdd",
+             "qdd_pred")
+PER_ARM = len(PER_JOINT) * 2 + 2
+
+
+def signal_names(n_arms: int = 2) -> list[str]:
+    """Names of `values`, in order (see the module docstring)."""
+    names = []
+    for a in range(n_arms):
+        arm = ARMS[a]
+        for j in (1, 2):
+            for s in PER_JOINT:
+                method, _, quantity = s.rpartition(".")
+                prefix = f"est.{method}.{arm}" if method else f"est.{arm}"
+                suffix = quantity.replace("_pred", f"{j}_pred") if "_pred" in quantity \
+                    else f"{quantity}{j}"
+                names.append(f"{prefix}.{suffix}")
+        names += [f"est.ekf_k.{arm}.nis", f"est.ekf_d.{arm}.nis"]
+    return names
+
+
+@njit(cache=True, error_model="numpy")
+def publish(values, sd, acc, kx, kxp, knis, dx, dxp, dnis, feed):
+    """Copy every estimate into values (layout of signal_names); feed: index into FEEDS."""
+    for a in range(sd.shape[0]):
+        base = a * 26
+        for j in range(2):
+            b = base + 12 * j
+            values[b] = sd[a, j]
+            values[b + 1] = acc[a, j]
+            values[b + 2] = kx[a, j]
+            values[b + 3] = kx[a, 2 + j]
+            values[b + 4] = kx[a, 4 + j]
+            values[b + 5] = kxp[a, 4 + j]
+            values[b + 6] = dx[a, j]
+            values[b + 7] = dx[a, 2 + j]
+            values[b + 8] = dx[a, 4 + j]
+            values[b + 9] = dxp[a, 4 + j]
+            if feed == 0:
+                values[b + 10] = sd[a, j]
+                values[b + 11] = sd[a, j]
+            elif feed == 1:
+                values[b + 10] = acc[a, j]
+                values[b + 11] = acc[a, j]
+            elif feed == 2:
+                values[b + 10] = kx[a, 4 + j]
+                values[b + 11] = kxp[a, 4 + j]
+            else:
+                values[b + 10] = dx[a, 4 + j]
+                values[b + 11] = dxp[a, 4 + j]
+        values[base + 24] = knis[a]
+        values[base + 25] = dnis[a]
+
+
+# The bank's whole state in one float64 buffer (one compiled call with few arguments: each
+# array argument costs about 0.1 us to unbox). (object, attribute, shape) in buffer order;
+# the estimators' attributes become views into the buffer, bank_step slices it the same way.
+def state_fields(n):
+    """The packed layout for n arms (see bank_step, which reads it in this order)."""
+    return (("second_difference", "_q", (n, 2, 2)), ("second_difference", "_count", (1,)),
+            ("second_difference", "coefficients", (5,)),
+            ("second_difference", "_filter", (n, 2, 4)), ("second_difference", "qdd", (n, 2)),
+            ("accelerometer", "geometry", (n, 5)), ("accelerometer", "base_angle", (n,)),
+            ("accelerometer", "_q", (n, 2)), ("accelerometer", "_count", (1,)),
+            ("accelerometer", "coefficients", (5,)), ("accelerometer", "_filter", (n, 2, 4)),
+            ("accelerometer", "raw", (n, 2)), ("accelerometer", "qdd", (n, 2)),
+            ("ekf_k", "x", (n, 6)), ("ekf_k", "x_pred", (n, 6)), ("ekf_k", "P", (n, 6, 6)),
+            ("ekf_k", "nis", (n,)), ("ekf_k", "started", (n,)), ("ekf_k", "geometry", (n, 5)),
+            ("ekf_k", "F", (6, 6)), ("ekf_k", "Q", (6, 6)), ("ekf_k", "W", (4, 4)),
+            ("ekf_k", "P0", (6, 6)),
+            ("ekf_d", "x", (n, 6)), ("ekf_d", "x_pred", (n, 6)), ("ekf_d", "P", (n, 6, 6)),
+            ("ekf_d", "nis", (n,)), ("ekf_d", "started", (n,)), ("ekf_d", "tau_prev", (n, 2)),
+            ("ekf_d", "geometry", (n, 5)), ("ekf_d", "phi", (n, 2, 6)), ("ekf_d", "gamma", (3,)),
+            ("ekf_d", "Q", (6, 6)), ("ekf_d", "W", (4, 4)), ("ekf_d", "P0", (6, 6)))
+
+
+@njit(cache=True, error_model="numpy")
+def _field(buf, off, i):
+    return buf[off[i]:off[i + 1]]
+
+
+@njit(cache=True, error_model="numpy")
+def bank_step(buf, off, k_work, d_work, values, q, accel, tau, T, feed):
+    """The four estimators and publish in one compiled call, state in buf (state_fields)."""
+    n = q.shape[0]
+    sd_q = _field(buf, off, 0).reshape((n, 2, 2))
+    sd_count = _field(buf, off, 1)
+    sd_c = _field(buf, off, 2)
+    sd_s = _field(buf, off, 3).reshape((n, 2, 4))
+    sd_out = _field(buf, off, 4).reshape((n, 2))
+    ac_g = _field(buf, off, 5).reshape((n, 5))
+    ac_base = _field(buf, off, 6)
+    ac_q = _field(buf, off, 7).reshape((n, 2))
+    ac_count = _field(buf, off, 8)
+    ac_c = _field(buf, off, 9)
+    ac_s = _field(buf, off, 10).reshape((n, 2, 4))
+    ac_raw = _field(buf, off, 11).reshape((n, 2))
+    ac_out = _field(buf, off, 12).reshape((n, 2))
+    k_x = _field(buf, off, 13).reshape((n, 6))
+    k_xp = _field(buf, off, 14).reshape((n, 6))
+    k_p = _field(buf, off, 15).reshape((n, 6, 6))
+    k_nis = _field(buf, off, 16)
+    k_started = _field(buf, off, 17)
+    k_g = _field(buf, off, 18).reshape((n, 5))
+    k_f = _field(buf, off, 19).reshape((6, 6))
+    k_q = _field(buf, off, 20).reshape((6, 6))
+    k_w = _field(buf, off, 21).reshape((4, 4))
+    k_p0 = _field(buf, off, 22).reshape((6, 6))
+    d_x = _field(buf, off, 23).reshape((n, 6))
+    d_xp = _field(buf, off, 24).reshape((n, 6))
+    d_p = _field(buf, off, 25).reshape((n, 6, 6))
+    d_nis = _field(buf, off, 26)
+    d_started = _field(buf, off, 27)
+    d_taup = _field(buf, off, 28).reshape((n, 2))
+    d_g = _field(buf, off, 29).reshape((n, 5))
+    d_phi = _field(buf, off, 30).reshape((n, 2, 6))
+    d_gam = _field(buf, off, 31)
+    d_q = _field(buf, off, 32).reshape((6, 6))
+    d_w = _field(buf, off, 33).reshape((4, 4))
+    d_p0 = _field(buf, off, 34).reshape((6, 6))
+    second_difference_step(sd_q, sd_count, sd_c, sd_s, q, T, sd_out)
+    accelerometer_step(ac_g, ac_base, ac_q, ac_count, ac_c, ac_s, ac_raw, q, accel, T, ac_out)
+    ekfk_step(k_x, k_xp, k_p, k_nis, k_started, q, accel, k_g, k_f, k_q, k_w, k_p0, k_work)
+    ekfd_step(d_x, d_xp, d_p, d_nis, d_started, q, accel, tau, d_taup, d_g, d_phi, d_gam, d_q,
+              d_w, d_p0, d_work)
+    publish(values, sd_out, ac_out, k_x, k_xp, k_nis, d_x, d_xp, d_nis, feed)
+
+
+def pack_state(owner, n):
+    """Move the estimators' arrays into one buffer; their attributes become views of it.
+    Returns (buffer, offsets)."""
+    fields = state_fields(n)
+    sizes = [int(np.prod(shape)) for _, _, shape in fields]
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    buf = np.zeros(int(off[-1]))
+    for i, (obj, attr, shape) in enumerate(fields):
+        est = getattr(owner, obj)
+        old = np.asarray(getattr(est, attr), dtype=np.float64)
+        if old.shape != shape:
+            raise AssertionError(f"{obj}.{attr}: shape {old.shape}, layout {shape}")
+        view = buf[off[i]:off[i + 1]].reshape(shape)
+        view[...] = old
+        setattr(est, attr, view)
+    return buf, off
+
+
+def ekf_d_model(setting, models) -> np.ndarray:
+    """EKF-D's model parameters [arm, joint, 6] from the ekf_d.model setting."""
+    if isinstance(setting, str):
+        if setting == "thesis":
+            return np.stack([THESIS_FINAL["4-18"]] * len(models))
+        return np.stack([model_phi(m) for m in models])
+    return np.stack([np.asarray(setting, dtype=np.float64)] * len(models))
+
+
+class EstimatorBank:
+    """Both arms' estimators, stepped together once per tick.
+
+    models: the controller's ArmModel per arm (default ArmModel() for both; l1 and, for
+    EKF-D's "controller" model, the dynamics); radius: [arm, (x, y)] accelerometer distances
+    from the elbow (m); base_angle: per arm (rad); values: where to put the signals (a
+    float64 block of len(signal_names)).
+    """
+
+    def __init__(self, period_s: float, settings: EstimationSettings | None = None,
+                 models=None, radius=((0.15, 0.15), (0.15, 0.15)), base_angle=(0.0, 0.0),
+                 values=None):
+        settings = settings or EstimationSettings()
+        models = models or (ArmModel(), ArmModel())
+        settings.check_period(period_s)
+        if settings.feed not in FEEDS:
+            raise ValueError(f"estimation.feed: must be one of {FEEDS}, got {settings.feed!r}")
+        self.period_s = period_s
+        self.settings = settings
+        n = len(models)
+        radius = np.asarray(radius, dtype=np.float64)
+        if radius.shape != (n, 2):
+            raise ValueError(f"radius: must be [arm, (x, y)] of shape ({n}, 2), got "
+                             f"{radius.shape}")
+        l1 = [m.l1 for m in models]
+        self.second_difference = SecondDifference(period_s, settings.second_difference_cutoff_hz,
+                                                  n_arms=n)
+        self.accelerometer = AccelerometerAcceleration(
+            period_s, l1, radius[:, 0], radius[:, 1], bias=settings.accelerometer_bias[:n],
+            base_angle=base_angle, cutoff_hz=settings.accelerometer_cutoff_hz, n_arms=n)
+        k, d = settings.ekf_k, settings.ekf_d
+        self.ekf_k = EkfKinematic(period_s, l1, radius[:, 0], radius[:, 1], Q=k.Q, R=k.R,
+                                  P0=k.P0, n_arms=n)
+        self.ekf_d = EkfDynamic(period_s, l1, radius[:, 0], radius[:, 1],
+                                ekf_d_model(settings.ekf_d_model, models), Q=d.Q, R=d.R,
+                                P0=d.P0, n_arms=n)
+        self._state, self._offsets = pack_state(self, n)
+        self.feed = FEEDS.index(settings.feed)
+        self.qdd, self.qdd_pred = self._views(self.feed)
+        self.names = signal_names(n)
+        ident = settings.identification
+        self.identifier = None
+        if ident.enabled:
+            self.identifier = RegressorIdentifier(ident.regressor, ident.algorithm, None,
+                                                  ident.P0, ident.r, ident.forgetting,
+                                                  np.dtype(ident.dtype), n_arms=n,
+                                                  min_speed=ident.min_speed)
+            self._ident_source = FEEDS.index(ident.source)
+            self._qd = np.zeros((n, 2))
+            self._q_last = np.zeros((n, 2))
+            for a in range(n):
+                for j in range(2):
+                    for i in range(self.identifier.n):
+                        self.names.append(f"ident.{ARMS[a]}.{j + 1}.phi{i + 1}")
+        size = len(self.names)
+        self.values = np.zeros(size) if values is None else values
+        if self.values.shape != (size,) or self.values.dtype != np.float64:
+            raise ValueError(f"values: must be a float64 block of {size} entries")
+        self.index = {name: i for i, name in enumerate(self.names)}
+        self._ticks = 0
+        if self.identifier is not None:
+            idn = self.identifier
+            out = self.values[size - idn.theta.size:].reshape(idn.theta.shape)
+            out[...] = idn.theta
+            if idn.dtype == np.float64:  # the estimates are their own signals
+                idn.theta = out
+            self._ident_out = out
+            if self._ident_source >= 2:
+                est = self.ekf_k if self._ident_source == 2 else self.ekf_d
+                self._ident_qd, self._ident_qdd = est.x[:, 2:4], est.x[:, 4:6]
+            else:
+                self._ident_qd, self._ident_qdd = self._qd, self._views(self._ident_source)[0]
+
+    @classmethod
+    def from_rig(cls, rig: RigDescription, period_s: float,
+                 settings: EstimationSettings | None = None, models=None,
+                 base_angle=(0.0, 0.0), values=None) -> "EstimatorBank":
+        """A bank with the accelerometer radii of a rig description."""
+        radius = np.full((len(ARMS), 2), np.nan)
+        for a in rig.accels:
+            radius[ARMS.index(a.arm), "xy".index(a.axis)] = a.radius_m
+        if np.any(np.isnan(radius)):
+            raise ValueError("rig: every arm needs an x and a y accelerometer for the "
+                             "estimators")
+        return cls(period_s, settings, models, radius, base_angle, values)
+
+    def _views(self, feed):
+        return [(self.second_difference.qdd, self.second_difference.qdd),
+                (self.accelerometer.qdd, self.accelerometer.qdd),
+                (self.ekf_k.x[:, 4:6], self.ekf_k.x_pred[:, 4:6]),
+                (self.ekf_d.x[:, 4:6], self.ekf_d.x_pred[:, 4:6])][feed]
+
+    def step(self, q: np.ndarray, accel: np.ndarray, tau_applied: np.ndarray):
+        """One tick: q [arm, joint] rad, accel [arm, (x, y)] m/s^2 (bias-calibrated, sensor
+        frame), tau_applied [arm, joint] N m over the period that just ended (float64,
+        C-contiguous; not checked here, the loop passes its own arrays)."""
+        bank_step(self._state, self._offsets, self.ekf_k._work, self.ekf_d._work, self.values,
+                  q, accel, tau_applied, self.period_s, self.feed)
+        if self.identifier is not None:
+            self._identify(q, tau_applied)
+        self._ticks += 1
+
+    def _identify(self, q, tau):
+        idn = self.identifier
+        if self._ident_source < 2:  # backward-difference velocity for the non-EKF sources
+            if self._ticks:
+                np.subtract(q, self._q_last, out=self._qd)
+                self._qd /= self.period_s
+            self._q_last[:] = q
+        idn.samples += identify_step(idn._kind, idn._alg, idn.theta, idn.C, q, self._ident_qd,
+                                     self._ident_qdd, tau, idn.r, idn.forgetting,
+                                     idn.min_speed, idn._rows, idn._tmp, idn._work)
+        if idn.theta is not self._ident_out:
+            np.copyto(self._ident_out, idn.theta)
+
+    def signal(self, name: str) -> float:
+        """The latest value of one signal by name."""
+        return float(self.values[self.index[name]])
