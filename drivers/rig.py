@@ -24,9 +24,9 @@ class JointConfig:
     arm: str
     joint: int
     drive: str = "nsk"
-    axis: int = 0  # address on the drive chain (NSK) or CANopen node id (CiA-402)
-    dac_channel: int = 0
-    counter_channel: int = 0
+    axis: int = 0  # address on the drive chain (NSK, 0..15) or CANopen node id (CiA-402)
+    dac_channel: int = 0  # NSK only: a CiA-402 drive takes its torque on CAN
+    counter_channel: int = 0  # NSK only: a CiA-402 drive reports its position on CAN
     counts_per_rev: int = 614400
     direction: int = 1  # +1: counts and torque positive with q
     zero_offset_rad: float = 0.0  # q when the counters are cleared (the home pose)
@@ -165,8 +165,14 @@ def validate(rig: RigDescription):
                                                    f"(already used by {first})")
         axes_seen[(j.drive, j.axis)] = w
         if j.drive == "nsk":
+            if not 0 <= j.axis <= 15:
+                raise RigDescriptionError(f"{w}.axis", f"NSK chain address must be 0..15, "
+                                                       f"got {j.axis}")
             claim("dac", j.dac_channel, N_DAC, f"{w}.dac_channel")
-        claim("counter", j.counter_channel, N_COUNTERS, f"{w}.counter_channel")
+            claim("counter", j.counter_channel, N_COUNTERS, f"{w}.counter_channel")
+        elif not 1 <= j.axis <= 126:  # 127 is the host's own node id (its heartbeat)
+            raise RigDescriptionError(f"{w}.axis", f"CANopen node id must be 1..126, "
+                                                   f"got {j.axis}")
         if j.counts_per_rev <= 0:
             raise RigDescriptionError(f"{w}.counts_per_rev",
                                       f"must be > 0, got {j.counts_per_rev}")

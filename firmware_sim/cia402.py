@@ -1,0 +1,398 @@
+"""A CiA-402 servo drive on CAN, one per joint, as the stand-in models it.
+
+CANopen services (CiA 301) come from the `canopen` library's LocalNode (SDO server, NMT
+slave, heartbeat producer, EMCY producer); the drive profile (CiA 402) is here: the
+controlword / statusword state machine, modes 4 (profile torque) and 10 (cyclic synchronous
+torque), fixed PDOs exchanged on SYNC, and the communication watchdogs. The object
+dictionary is in `build_dictionary` and docs/wire.md.
+
+Torque units on the bus are per mille of the motor's rated torque 0x6076, which the stand-in
+sets to the motor's maximum torque (Table D-1), so 1000 = 88.2 N m on a shoulder.
+"""
+
+import math
+import struct
+import threading
+import time
+
+import canopen
+from canopen.objectdictionary import (
+    INTEGER8,
+    INTEGER16,
+    INTEGER32,
+    UNSIGNED8,
+    UNSIGNED16,
+    UNSIGNED32,
+    ODArray,
+    ODRecord,
+    ODVariable,
+)
+from canopen.sdo import SdoAbortedError
+
+from firmware_sim.faults import FaultPlan
+
+# CiA 402 states and their statusword (bit 9 remote always set).
+NOT_READY, SWITCH_ON_DISABLED, READY, SWITCHED_ON, ENABLED, QUICK_STOP, FAULT = range(7)
+STATUSWORD = {NOT_READY: 0x0200, SWITCH_ON_DISABLED: 0x0240, READY: 0x0231,
+              SWITCHED_ON: 0x0233, ENABLED: 0x0237, QUICK_STOP: 0x0217, FAULT: 0x0208}
+MODE_PROFILE_TORQUE = 4
+MODE_CYCLIC_TORQUE = 10
+SUPPORTED_MODES = (MODE_PROFILE_TORQUE, MODE_CYCLIC_TORQUE)
+
+# EMCY / 0x603F codes (CiA 301 and 402 code ranges; the particular choices are CHOSEN).
+EMCY_HEARTBEAT = 0x8130  # life guard or heartbeat error
+EMCY_SYNC = 0x8100  # communication, generic: SYNC lost
+EMCY_OVER_SPEED = 0x8400  # velocity speed controller
+EMCY_EXTERNAL = 0x9000  # external error (an injected drive alarm)
+ERROR_REGISTER = {EMCY_HEARTBEAT: 0x11, EMCY_SYNC: 0x11, EMCY_OVER_SPEED: 0x01,
+                  EMCY_EXTERNAL: 0x01}
+
+ABORT_VALUE_RANGE = 0x06090030
+RPDO = struct.Struct("<Hh")  # controlword, target torque
+TPDO = struct.Struct("<Hhi")  # statusword, torque actual, position actual
+STOPPED_RAD_S = 0.02  # a quick stop ends when the joint is this slow
+# Quick stop brakes with tau = -K tau_max / qd_max * qd (CHOSEN K: a shoulder at full speed
+# stops in about 0.1 s; stable at the plant's 1 ms tick, K tau_max / qd_max * T << J).
+QUICK_STOP_GAIN = 5.0
+# Statusword bits 14-15 (manufacturer specific) carry the low bits of the SYNC counter the
+# TPDO answers, so the host can tell a late TPDO from the one it is waiting for.
+SYNC_TAG_SHIFT = 14
+
+
+def _var(index, subindex, name, data_type, access="rw", default=0):
+    v = ODVariable(name, index, subindex)
+    v.data_type = data_type
+    v.access_type = access
+    v.default = default
+    return v
+
+
+def build_dictionary(node_id: int, rated_torque_mnm: int) -> canopen.ObjectDictionary:
+    """The drive's object dictionary (every object the stand-in implements)."""
+    od = canopen.ObjectDictionary()
+    od.node_id = node_id
+    plain = [
+        (0x1000, "Device type", UNSIGNED32, "ro", 0x00020192),  # CiA 402 servo drive
+        (0x1001, "Error register", UNSIGNED8, "ro", 0),
+        (0x1005, "COB-ID SYNC", UNSIGNED32, "ro", 0x80),
+        (0x1017, "Producer heartbeat time", UNSIGNED16, "rw", 0),
+        (0x1019, "Synchronous counter overflow value", UNSIGNED8, "ro", 240),
+        (0x2100, "SYNC timeout", UNSIGNED16, "rw", 100),  # ms, manufacturer specific
+        (0x603F, "Error code", UNSIGNED16, "ro", 0),
+        (0x6007, "Abort connection option code", INTEGER16, "rw", 3),
+        (0x6040, "Controlword", UNSIGNED16, "rw", 0),
+        (0x6041, "Statusword", UNSIGNED16, "ro", 0),
+        (0x605A, "Quick stop option code", INTEGER16, "ro", 2),
+        (0x6060, "Modes of operation", INTEGER8, "rw", 0),
+        (0x6061, "Modes of operation display", INTEGER8, "ro", 0),
+        (0x6064, "Position actual value", INTEGER32, "ro", 0),
+        (0x6071, "Target torque", INTEGER16, "rw", 0),
+        (0x6072, "Max torque", UNSIGNED16, "rw", 1000),
+        (0x6076, "Motor rated torque", UNSIGNED32, "ro", rated_torque_mnm),
+        (0x6077, "Torque actual value", INTEGER16, "ro", 0),
+        (0x6087, "Torque slope", UNSIGNED32, "rw", 10000),  # per mille / s
+        (0x6502, "Supported drive modes", UNSIGNED32, "ro", (1 << 3) | (1 << 9)),
+    ]
+    for index, name, dtype, access, default in plain:
+        od.add_object(_var(index, 0, name, dtype, access, default))
+    hb = ODArray("Consumer heartbeat time", 0x1016)
+    hb.add_member(_var(0x1016, 0, "Number of entries", UNSIGNED8, "ro", 1))
+    hb.add_member(_var(0x1016, 1, "Consumer 1", UNSIGNED32, "rw", 0))  # node << 16 | ms
+    od.add_object(hb)
+    ident = ODRecord("Identity object", 0x1018)
+    for sub, name, value in ((0, "Number of entries", 2), (1, "Vendor-ID", 0),
+                             (2, "Product code", 0x0402)):
+        ident.add_member(_var(0x1018, sub, name, UNSIGNED32 if sub else UNSIGNED8, "ro",
+                              value))
+    od.add_object(ident)
+    pdos = [(0x1400, 0x200, None), (0x1600, None, (0x60400010, 0x60710010)),
+            (0x1800, 0x180, None), (0x1A00, None, (0x60410010, 0x60770010, 0x60640020))]
+    for index, cob, mapping in pdos:
+        rec = ODRecord(f"PDO parameter {index:04X}", index)
+        entries = (cob + node_id, 1) if mapping is None else mapping
+        rec.add_member(_var(index, 0, "Number of entries", UNSIGNED8, "ro", len(entries)))
+        for sub, value in enumerate(entries, 1):
+            dtype = UNSIGNED8 if mapping is None and sub == 2 else UNSIGNED32
+            rec.add_member(_var(index, sub, f"Entry {sub}", dtype, "ro", value))
+        od.add_object(rec)
+    return od
+
+
+class Cia402Drive:
+    """One joint's CiA-402 drive: CANopen node, state machine, torque and watchdogs.
+
+    The CAN side runs in the network's receive thread (SDO, NMT, RPDO, SYNC); the plant side
+    (`torque`, `supervise`) in the stand-in's; one lock keeps them apart. SYNC and fault
+    times are plant time (s); heartbeats are wall-clock, as they are on a real bus.
+    """
+
+    def __init__(self, node_id: int, tau_max: float, qd_max: float, counts_per_rev: int,
+                 direction: int = 1, origin_counts: int = 0, faults: FaultPlan | None = None,
+                 name: str = ""):
+        self.node_id = node_id
+        self.tau_max = tau_max
+        self.qd_max = qd_max
+        self.counts_per_rev = counts_per_rev
+        self.direction = direction
+        self.origin_counts = origin_counts
+        self.faults = faults or FaultPlan()
+        self.name = name
+        self.node = canopen.LocalNode(node_id, build_dictionary(node_id, round(tau_max * 1000)))
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        self._lock = threading.RLock()
+        self.state = SWITCH_ON_DISABLED
+        self.mode = 0
+        self.controlword = 0
+        self.target = 0  # per mille, applied
+        self._rpdo = None  # (controlword, target) received, applied at the next SYNC
+        self.max_torque = 1000
+        self.torque_slope = 10000
+        self.sync_timeout_ms = 100
+        self.abort_option = 3
+        self.heartbeat_consumer = 0
+        self.error_code = 0
+        self.error_register = 0
+        self.demand = 0.0  # per mille, after the profile ramp
+        self.torque_actual = 0.0  # N m the motor makes (motor frame)
+        self.position = 0  # counts, motor frame
+        self.qd = 0.0  # rad/s, motor frame
+        self.t = 0.0  # plant time of the last supervise
+        self.last_sync_t: float | None = None
+        self.last_heartbeat: float | None = None  # monotonic s
+        self._comm_lost = set()
+        self._hb_silenced = False
+        self.syncs = 0
+
+    # -- CAN side -------------------------------------------------------------------------
+    def attach(self, network: canopen.Network):
+        """Put the drive on a network; it boots into NMT pre-operational."""
+        network.add_node(self.node)
+        network.subscribe(0x200 + self.node_id, self._on_rpdo)
+        network.subscribe(0x80, self._on_sync)
+        network.subscribe(0, self._on_nmt)
+        self._boot()
+
+    def _boot(self):
+        self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
+        self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the heartbeat (0x1017)
+
+    def _on_nmt(self, can_id, data, timestamp):
+        cmd, node = struct.unpack_from("BB", data)
+        if node in (0, self.node_id) and cmd in (0x81, 0x82):
+            with self._lock:
+                if cmd == 0x81:  # reset node: the application restarts too
+                    self.state = SWITCH_ON_DISABLED
+                    self.mode = 0
+                    self.error_code = self.error_register = 0
+                self.last_sync_t = self.last_heartbeat = None
+                self._comm_lost.clear()
+            self._boot()
+
+    def _operational(self) -> bool:
+        return self.node.nmt.state == "OPERATIONAL"
+
+    def _on_rpdo(self, can_id, data, timestamp):
+        if self._operational() and len(data) >= RPDO.size:
+            self._rpdo = RPDO.unpack_from(data)
+
+    def _on_sync(self, can_id, data, timestamp):
+        if not self._operational():
+            return
+        with self._lock:
+            self.syncs += 1
+            self.last_sync_t = self.t
+            self._comm_lost.discard(EMCY_SYNC)
+            if self._rpdo is not None:
+                cw, self.target = self._rpdo
+                self._rpdo = None
+                self._command(cw)
+            tag = (data[0] if data else self.syncs) & 0x3
+            pdo = TPDO.pack(self.statusword | tag << SYNC_TAG_SHIFT, self._torque_permille(),
+                            _int32(self.position))
+        self.node.network.send_message(0x180 + self.node_id, pdo)
+
+    def heard_heartbeat(self, can_id, data, timestamp):
+        """The host's heartbeat (subscribed for the configured consumer node)."""
+        if not self._hb_silenced:
+            self.last_heartbeat = time.monotonic()
+            self._comm_lost.discard(EMCY_HEARTBEAT)
+
+    def _on_read(self, index, subindex, od):
+        with self._lock:
+            live = {0x1001: self.error_register, 0x603F: self.error_code,
+                    0x6040: self.controlword, 0x6041: self.statusword, 0x6060: self.mode,
+                    0x6061: self.mode, 0x6064: _int32(self.position),
+                    0x6071: self.target, 0x6072: self.max_torque,
+                    0x6077: self._torque_permille(), 0x6087: self.torque_slope,
+                    0x2100: self.sync_timeout_ms, 0x6007: self.abort_option}
+            if index == 0x1016 and subindex == 1:
+                return self.heartbeat_consumer
+            return live.get(index)
+
+    def _on_write(self, index, subindex, od, data):
+        value = od.decode_raw(data)
+        with self._lock:
+            if index == 0x6040:
+                self._command(value)
+            elif index == 0x6060:
+                if value not in SUPPORTED_MODES:
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
+                self.mode = value
+            elif index == 0x6071:
+                self.target = value
+            elif index == 0x6072:
+                if value > 1000:
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
+                self.max_torque = value
+            elif index == 0x6087:
+                self.torque_slope = value
+            elif index == 0x2100:
+                self.sync_timeout_ms = value
+            elif index == 0x6007:
+                if not 0 <= value <= 3:
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
+                self.abort_option = value
+            elif index == 0x1016 and subindex == 1:
+                self._consume_heartbeat(value)
+
+    def _consume_heartbeat(self, value: int):
+        old = (self.heartbeat_consumer >> 16) & 0x7F
+        if old and self.heartbeat_consumer & 0xFFFF:
+            self.node.network.unsubscribe(0x700 + old, self.heard_heartbeat)
+        self.heartbeat_consumer = value
+        self.last_heartbeat = None  # monitoring starts with the first heartbeat
+        producer, ms = (value >> 16) & 0x7F, value & 0xFFFF
+        if producer and ms:
+            self.node.network.subscribe(0x700 + producer, self.heard_heartbeat)
+
+    # -- state machine --------------------------------------------------------------------
+    @property
+    def statusword(self) -> int:
+        return STATUSWORD[self.state]
+
+    @property
+    def alarm_output(self) -> bool:
+        """The drive's fault relay (wired to an I/O bridge status bit like an NSK's)."""
+        return self.state == FAULT
+
+    def _command(self, cw: int):
+        """Apply a controlword (CiA 402 transitions; fault reset on bit 7's rising edge)."""
+        rising_reset = bool(cw & 0x80) and not self.controlword & 0x80
+        self.controlword = cw
+        s = self.state
+        if rising_reset:
+            self.error_code = self.error_register = 0
+            self._comm_lost.clear()
+            if s == FAULT:
+                self.state = SWITCH_ON_DISABLED
+                self.node.emcy.reset()
+            return
+        if cw & 0x80:
+            return
+        if cw & 0x02 == 0:  # disable voltage
+            if s in (READY, SWITCHED_ON, ENABLED, QUICK_STOP):
+                self.state = SWITCH_ON_DISABLED
+        elif cw & 0x04 == 0:  # quick stop
+            if s == ENABLED:
+                self.state = QUICK_STOP
+            elif s in (READY, SWITCHED_ON):
+                self.state = SWITCH_ON_DISABLED
+        elif cw & 0x01 == 0:  # shutdown
+            if s in (SWITCH_ON_DISABLED, SWITCHED_ON, ENABLED):
+                self.state = READY
+        elif cw & 0x08 == 0:  # switch on / disable operation
+            if s in (READY, ENABLED):
+                self.state = SWITCHED_ON
+        elif s in (READY, SWITCHED_ON):  # switch on + enable operation
+            self.state = ENABLED
+            self.demand = 0.0
+
+    def fault(self, code: int):
+        """Enter Fault (torque off), latch the error code, send EMCY."""
+        with self._lock:
+            if self.state == FAULT:
+                return
+            self.state = FAULT
+            self.error_code = code
+            self.error_register = ERROR_REGISTER.get(code, 0x01)
+        self.node.emcy.send(code, self.error_register)
+
+    def _communication_lost(self, code: int):
+        """0x6007's reaction to a lost SYNC or heartbeat: 1 fault, 2 disable voltage,
+        3 quick stop (0: none). The EMCY goes out in every case."""
+        self._comm_lost.add(code)
+        if self.abort_option == 1:
+            self.fault(code)
+            return
+        self.error_code = code
+        self.error_register = ERROR_REGISTER[code]
+        if self.abort_option == 2 and self.state in (READY, SWITCHED_ON, ENABLED):
+            self.state = SWITCH_ON_DISABLED
+        elif self.abort_option == 3:
+            self._command(0x02)
+        self.node.emcy.send(code, self.error_register)
+
+    # -- plant side -----------------------------------------------------------------------
+    def _torque_permille(self) -> int:
+        return round(self.torque_actual / self.tau_max * 1000)
+
+    def torque(self) -> float:
+        """Torque (N m, motor frame) the drive makes over the next plant step."""
+        with self._lock:
+            limit = self.max_torque / 1000 * self.tau_max
+            if self.mode == MODE_CYCLIC_TORQUE:  # the target of the last SYNC, as it is
+                self.demand = float(max(-self.max_torque, min(self.max_torque, self.target)))
+            if self.state == ENABLED and self.mode in SUPPORTED_MODES:
+                tau = self.demand / 1000 * self.tau_max
+            elif self.state == QUICK_STOP:
+                tau = -QUICK_STOP_GAIN * self.tau_max / self.qd_max * self.qd  # brake to rest
+            else:
+                tau = 0.0
+            self.torque_actual = max(-limit, min(limit, tau))
+            return self.torque_actual
+
+    def supervise(self, t: float, q: float, qd: float, dt: float):
+        """After a plant step of dt s ending at plant time t, with the joint at q rad and
+        qd rad/s (joint frame): position, ramps, faults and the communication watchdogs."""
+        emcy = []
+        with self._lock:
+            self.t = t
+            self.qd = self.direction * qd
+            self.position = self.origin_counts + self.direction * math.floor(
+                q * self.counts_per_rev / (2 * math.pi) + 0.5)
+            self.position += sum(int(f.value) for f in
+                                 self.faults.active("encoder-glitch", t, self.name))
+            if self.mode == MODE_PROFILE_TORQUE:  # towards the target at 0x6087
+                target = max(-self.max_torque, min(self.max_torque, self.target))
+                step = self.torque_slope * dt
+                self.demand += max(-step, min(step, target - self.demand))
+            if self.state == QUICK_STOP and abs(qd) < STOPPED_RAD_S:
+                self.state = SWITCH_ON_DISABLED  # quick stop option 2: then disabled
+            if abs(qd) > self.qd_max and self.state != FAULT:
+                emcy.append(EMCY_OVER_SPEED)
+            self._inject(t)
+            if (self.last_sync_t is not None and EMCY_SYNC not in self._comm_lost
+                    and t - self.last_sync_t > self.sync_timeout_ms / 1000):
+                self._communication_lost(EMCY_SYNC)
+            ms = self.heartbeat_consumer & 0xFFFF
+            if (ms and self.last_heartbeat is not None and EMCY_HEARTBEAT not in self._comm_lost
+                    and time.monotonic() - self.last_heartbeat > ms / 1000):
+                self._communication_lost(EMCY_HEARTBEAT)
+        for code in emcy:
+            self.fault(code)
+
+    def _inject(self, t: float):
+        if self.faults.active("heartbeat-loss", t, self.name):
+            if not self._hb_silenced:
+                self._hb_silenced = True
+                self.node.nmt.stop_heartbeat()
+        elif self._hb_silenced:
+            self._hb_silenced = False
+            self.node.nmt.start_heartbeat(self.node.sdo[0x1017].raw)
+        if self.faults.fire_once("drive-alarm", t, self.name):
+            self.fault(EMCY_EXTERNAL)
+
+
+def _int32(value: int) -> int:
+    return (value + (1 << 31)) % (1 << 32) - (1 << 31)

@@ -1,0 +1,126 @@
+"""Fault injection: what can go wrong on the rig, selectable per run of the stand-in.
+
+A fault is written `KIND@AT[+DURATION][:TARGET][=VALUE]` (times in s of plant time from the
+start of the run; no duration: until the end of the run), for example
+
+    chain-garbage@0.5+0.2        random bytes instead of the drive chain's answers
+    bridge-corrupt@1.0+0.01:up   frames to the host corrupted for 10 ms
+    drive-alarm@2.0:left2        the Left elbow's drive raises an alarm
+    encoder-glitch@1.5:right1=800  the Right shoulder's counter slips by 800 counts
+
+Each part of the stand-in asks `FaultPlan.active(kind, t, target)` at its own time.
+"""
+
+from dataclasses import dataclass, field
+
+# kind -> (what it does, what the target names, default value)
+FAULT_KINDS = {
+    "chain-garbage": ("random bytes on the drive chain's line instead of its answers", "", 0),
+    "chain-silence": ("the drive chain answers nothing, not even the echo", "", 0),
+    "bridge-corrupt": ("I/O bridge frames corrupted (one byte flipped)", "up | down", 0),
+    "bridge-drop": ("I/O bridge frames lost", "up | down", 0),
+    "drive-alarm": ("a drive raises its alarm once, at AT", "joint: left1 .. right2", 0),
+    "heartbeat-loss": ("a CAN drive stops its heartbeat and stops hearing the host's",
+                       "joint", 0),
+    "encoder-glitch": ("a joint's position count jumps by VALUE counts", "joint", 1000),
+    "adc-saturation": ("an ADC channel reads full scale (VALUE < 0: negative full scale)",
+                       "ADC channel 0..7", 1),
+    "estop": ("an arm's enable input opens: its drives lose power", "left | right", 0),
+}
+JOINT_NAMES = {"left1": (0, 0), "left2": (0, 1), "right1": (1, 0), "right2": (1, 1)}
+ARM_NAMES = {"left": 0, "right": 1}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault: kind, start (s), duration (s, None: to the end), target, value."""
+
+    kind: str
+    at_s: float
+    duration_s: float | None = None
+    target: str = ""
+    value: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"fault kind {self.kind!r} unknown; known: {sorted(FAULT_KINDS)}")
+        if self.at_s < 0 or (self.duration_s is not None and self.duration_s < 0):
+            raise ValueError(f"fault {self.kind}: times must be >= 0")
+        needs = FAULT_KINDS[self.kind][1]
+        if needs and self.target not in _targets(self.kind):
+            raise ValueError(f"fault {self.kind}: target {self.target!r} is not one of "
+                             f"{sorted(_targets(self.kind))}")
+
+    def active(self, t: float) -> bool:
+        """True at plant time t (s)."""
+        return self.at_s <= t and (self.duration_s is None or t < self.at_s + self.duration_s)
+
+    def to_text(self) -> str:
+        text = f"{self.kind}@{self.at_s:g}"
+        if self.duration_s is not None:
+            text += f"+{self.duration_s:g}"
+        if self.target:
+            text += f":{self.target}"
+        if self.value != FAULT_KINDS[self.kind][2]:
+            text += f"={self.value:g}"
+        return text
+
+
+def _targets(kind: str) -> set[str]:
+    if kind.startswith("bridge-"):
+        return {"up", "down"}
+    if kind in ("drive-alarm", "heartbeat-loss", "encoder-glitch"):
+        return set(JOINT_NAMES)
+    if kind == "adc-saturation":
+        return {str(c) for c in range(8)}
+    if kind == "estop":
+        return set(ARM_NAMES)
+    return {""}
+
+
+def parse_fault(text: str) -> Fault:
+    """A Fault from `KIND@AT[+DURATION][:TARGET][=VALUE]`; ValueError names what is wrong."""
+    spec = text.strip()
+    if "@" not in spec:
+        raise ValueError(f"fault {text!r}: expected KIND@AT[+DURATION][:TARGET][=VALUE]")
+    kind, rest = spec.split("@", 1)
+    value = None
+    if "=" in rest:
+        rest, value = rest.split("=", 1)
+    target = ""
+    if ":" in rest:
+        rest, target = rest.split(":", 1)
+    duration = None
+    if "+" in rest:
+        rest, duration = rest.split("+", 1)
+    try:
+        default = FAULT_KINDS[kind][2] if kind in FAULT_KINDS else 0
+        return Fault(kind, float(rest), None if duration is None else float(duration),
+                     target, default if value is None else float(value))
+    except ValueError as exc:
+        raise ValueError(f"fault {text!r}: {exc}") from None
+
+
+@dataclass
+class FaultPlan:
+    """The faults of one run."""
+
+    faults: tuple[Fault, ...] = ()
+    _fired: set = field(default_factory=set)
+
+    def active(self, kind: str, t: float, target: str | None = None) -> list[Fault]:
+        """Faults of `kind` (for `target`, if given) active at plant time t."""
+        if not self.faults:  # the usual case, asked several times per tick
+            return []
+        return [f for f in self.faults if f.kind == kind and f.active(t)
+                and (target is None or f.target == target)]
+
+    def fire_once(self, kind: str, t: float, target: str) -> list[Fault]:
+        """Faults of `kind` for `target` whose start has come and that have not fired yet
+        (one-shot)."""
+        if not self.faults:
+            return []
+        due = [f for f in self.faults if f.kind == kind and f.target == target
+               and f.at_s <= t and f not in self._fired]
+        self._fired.update(due)
+        return due

@@ -1,0 +1,142 @@
+"""`hil sim`: the stand-in of the rig as its own process.
+
+It creates the ptys of the NSK drive chain and the I/O bridge and, when the rig description
+puts any joint on a CiA-402 drive, a python-can-remote server on 127.0.0.1; prints exactly
+one JSON line on stdout with everything a host needs to connect (give it to
+drivers.connect.open_rig_io); then runs the plant free on its own clock until SIGINT or
+SIGTERM. `SimProcess` starts it as a child process from Python.
+"""
+
+import argparse
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+from drivers.rig import RigDescription
+from hil.standin import (
+    FAULT_KINDS,
+    LinkConfig,
+    open_server,
+    parse_faults,
+    plant_config,
+    standin_config,
+)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hil sim", description=__doc__.split("\n\n")[0])
+    p.add_argument("--rig", type=Path, help="rig description, JSON or TOML (default: thesis)")
+    p.add_argument("--period", type=float, default=1e-3, help="plant tick, s (default 0.001)")
+    p.add_argument("--watchdog", type=float, default=0.05,
+                   help="I/O bridge watchdog, s without host frames (default 0.05)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    p.add_argument("--no-friction", action="store_true", help="frictionless joints")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@AT[+DUR][:TARGET][=V]",
+                   help="inject a fault (repeatable); --list-faults shows the kinds")
+    p.add_argument("--list-faults", action="store_true", help="print the fault kinds and exit")
+    p.add_argument("--bridge-baudrate", type=int, help="model the bridge link's byte time")
+    p.add_argument("--bridge-latency", type=float, default=0.0, help="bridge link latency, s")
+    p.add_argument("--chain-baudrate", type=int, help="model the drive chain's byte time")
+    p.add_argument("--chain-latency", type=float, default=0.0, help="drive chain latency, s")
+    p.add_argument("--can-port", type=int, default=0, help="CAN server TCP port (0: any free)")
+    return p
+
+
+def load_rig(path: Path) -> RigDescription:
+    """A rig description from a JSON or TOML file."""
+    text = path.read_text()
+    data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    return RigDescription.from_dict(data)
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.list_faults:
+        for kind, (what, target, _) in FAULT_KINDS.items():
+            print(f"{kind:<16}{what}" + (f" (target: {target})" if target else ""))
+        return 0
+    try:
+        rig = load_rig(args.rig) if args.rig else RigDescription()
+        faults = parse_faults(args.fault)
+        config = standin_config(rig, plant_config(friction=not args.no_friction),
+                                seed=args.seed, noise=not args.no_noise, faults=faults)
+        links = LinkConfig(period_s=args.period, watchdog_s=args.watchdog,
+                           bridge_baudrate=args.bridge_baudrate,
+                           bridge_latency_s=args.bridge_latency,
+                           chain_baudrate=args.chain_baudrate,
+                           chain_latency_s=args.chain_latency, can_port=args.can_port)
+        server = open_server(rig, config, links)
+    except (OSError, ValueError) as exc:
+        print(f"hil sim: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        print(json.dumps({**server.connection(), "rig": rig.to_dict()}), flush=True)
+        server.run(stop)
+    finally:
+        server.close()
+    dropped = server.bridge_line.dropped + (server.chain_line.dropped if server.chain_line else 0)
+    print(f"hil sim: stopped after {server.ticks} ticks ({server.late_ticks} late, "
+          f"{server.lost_s:.3f} s lost, {dropped} bytes not taken by the host)", file=sys.stderr)
+    return 0
+
+
+class SimProcess:
+    """`hil sim ARGS` as a child process; `connection` is its JSON line."""
+
+    def __init__(self, args=(), start_timeout_s: float = 60.0):
+        self.args = tuple(args)
+        self.start_timeout_s = start_timeout_s
+        root = str(Path(__file__).resolve().parent.parent)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", *self.args],
+                                     stdout=subprocess.PIPE, env=env, cwd=root)
+        try:
+            self.connection = json.loads(self._line())
+        except BaseException:
+            self.stop()
+            raise
+
+    def _line(self) -> bytes:
+        deadline = time.monotonic() + self.start_timeout_s
+        line = b""
+        while not line.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self.proc.stdout], [], [], left)[0]:
+                raise TimeoutError(f"hil sim printed no connection line in "
+                                   f"{self.start_timeout_s} s")
+            chunk = os.read(self.proc.stdout.fileno(), 4096)
+            if not chunk:
+                raise RuntimeError(f"hil sim exited (code {self.proc.wait()}) before its "
+                                   f"connection line")
+            line += chunk
+        return line
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM, then SIGKILL if it has not exited within timeout_s; its exit code."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stdout.close()
+        return self.proc.returncode
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
