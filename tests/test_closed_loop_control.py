@@ -196,9 +196,11 @@ def test_a_failed_expectation_and_a_fault_are_reported():
     assert by_key["final_error_max_m"]["value"] == pytest.approx(arm(result)["final_error_m"])
     assert by_key["path_deviation_max_m"]["passed"]
     assert not result.passed
-    hit = run(**{"obstacles": [{"position": [-0.21, 0.19], "radius_m": 0.005}],
-                 "expect": {"fault": "obstacle_collision"}})
-    assert hit.summary["fault"]["reason"] == "obstacle_collision"
+    # Both end-effectors sent to points 5 mm apart: their 10 mm link outlines must touch.
+    hit = run(**{"phases": [{"name": "meet", "duration_s": 1.2, "left": [0.0, 0.25],
+                             "right": [0.005, 0.25]}],
+                 "expect": {"fault": "arm_collision"}})
+    assert hit.summary["fault"]["reason"] == "arm_collision"
     assert hit.passed
     assert len(hit.traces["t"]) < 1200  # the run stopped at the fault
 
