@@ -3,12 +3,16 @@ trajectory"): per arm and phase, the final error, whether the target was reached
 largest distance of the path from the straight segment between the phase's initial
 position and its target, the peak speed, and the largest distance from the reference
 impedance response (eq. 5-7 with no external force, from the phase's initial state).
+Run-wide, where they apply: the distance between the end-effectors and the sag of the string
+payload (hil.dual_arm adds the clearances).
 """
 
 import math
 
 import numpy as np
 from scipy.linalg import expm
+
+from hil.payload import string_sag
 
 
 def segment_distance(points: np.ndarray, a, b) -> np.ndarray:
@@ -66,20 +70,30 @@ def phase_metrics(t, x, xd, start, target, tolerance_m, Km=None, Bm=None, v0=Non
     return out
 
 
-def evaluate_expectations(expect: dict, summary: dict, keys: dict) -> list[dict]:
+def evaluate_expectations(expect: dict, summary: dict, keys: dict,
+                          arm: str | None = None) -> list[dict]:
     """Each `[expect]` entry against the summary: a list of {key, metric, limit, value,
     passed}. keys maps an expect key to (metric, "max" | "min" | "equal"). Arm metrics take
-    the worst value over every arm and phase that had a target; `saturated_ticks` and
-    `fault` are run-wide."""
+    the worst value over every arm and phase that had a target (over one arm's phases for
+    the entries of an `expect.left` / `expect.right` table, keys "left.<key>"); `saturated_ticks`,
+    `fault` and the dual-arm metrics (summary["dual_arm"], hil.dual_arm) are run-wide."""
     results = []
+    dual = summary.get("dual_arm", {})
     for key, limit in expect.items():
+        if isinstance(limit, dict):  # [expect.left] or [expect.right]
+            results += [dict(r, key=f"{key}.{r['key']}")
+                        for r in evaluate_expectations(limit, summary, keys, key)]
+            continue
         metric, kind = keys[key]
         if metric in ("saturated_ticks", "fault"):
             value = summary[metric]
             if metric == "fault":
                 value = False if value is None else value["reason"]
+        elif metric in dual:
+            value = dual[metric]
         else:
-            values = [m[metric] for phase in summary["phases"] for m in phase["arms"].values()]
+            values = [m[metric] for phase in summary["phases"]
+                      for name, m in phase["arms"].items() if arm in (None, name)]
             values = [v for v in values if v is not None]
             if not values:
                 value = None
@@ -98,3 +112,17 @@ def evaluate_expectations(expect: dict, summary: dict, keys: dict) -> list[dict]
         results.append({"key": key, "metric": metric, "limit": limit, "value": value,
                         "passed": bool(passed)})
     return results
+
+
+def ee_distance_stats(x_left, x_right) -> dict:
+    """min, max, mean (m) of the distance between the end-effectors (n x 2 each)."""
+    d = np.linalg.norm(np.asarray(x_right) - np.asarray(x_left), axis=1)
+    return {"min": float(d.min()), "max": float(d.max()), "mean": float(d.mean())}
+
+
+def max_string_sag(distances, length: float) -> float:
+    """Largest mid-span sag (m) of a string of `length` m between points the given distances
+    apart (hil.payload.string_sag; the sag only grows as the span shrinks, so it is the sag at
+    the smallest distance)."""
+    return string_sag(float(np.min(distances)), length)
+

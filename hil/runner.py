@@ -1,305 +1,291 @@
-"""The lockstep runner: one experiment setup against the in-process stand-in, headless.
+"""Running an experiment setup: in-process (`run_setup`) or headless (`hil run`).
 
-Every tick is read -> estimate -> control -> safety -> write:
+Both run the same tick, `hil.setup_controller.SetupController` in the real-time loop
+(`hil.loop.core.Loop`): read -> estimate -> control -> safety -> write, after the loop's
+configuring (drive set-up, counters cleared at the home pose, accelerometer calibration at
+rest, the joint-PD move to the setup's start pose). Both judge the run from its trace
+(`hil.run_summary`): per arm and phase final error, reached, path deviation from the straight
+segment, tracking error from the reference impedance response, peak speed; the `[expect]`
+results.
 
-* read: the drivers' Measurement (resolver angles, accelerometers, status);
-* estimate: joint velocity and acceleration from the `[acceleration]` source (for now the
-  second difference of position, eq. 5-72; the EKFs of 5.5 plug in through
-  `hil.acceleration.ACCELERATION_SOURCES`);
-* control: the phase's targets, the virtual forces (inter-arm impedance, obstacles), the
-  controller and, if enabled, the perturbation observer with its predictor;
-* safety: `hil.safety.SafetyMonitor` (a fault ends the run with zero torque);
-* write: the torque command for the next period.
-
-The run starts at the rig's home pose, where the counters are cleared and the
-accelerometers calibrated at rest. `run_setup` returns the traces and a summary (per arm
-and phase: final error, reached, path deviation from the straight segment, tracking error
-from the reference impedance response, peak speed) with the `[expect]` results.
+* `run_setup(setup)`: the loop in this process on a new lockstep stand-in, as fast as
+  possible, the trace read back from the ring. What the tests and benchmarks use.
+* `hil run SETUP [--rig lockstep|sim|CONNECTION] [--duration S] [--out DIR] [--json]
+  [--paced]`: the loop in its own process (`hil.loop.process.LoopProcess`), a recorder process
+  writing the `.htr` trace into DIR, the summary from the trace file; lockstep by default, free
+  against a `hil sim` process or a rig with `--rig`. docs/loop.md "Headless runs".
 """
 
 import argparse
+import contextlib
 import json
-import math
+import os
+import re
+import signal
 import sys
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
-from numba import njit
 
-from drivers.rig import ARMS, RigDescription
-from hil.acceleration import ACCELERATION_SOURCES
-from hil.control.coordination import inter_arm_force, payload_line_force, repulsive_force
-from hil.control.impedance import ThreePartImpedance, TwoPartImpedance, worst_case_mass
-from hil.control.observer import PerturbationObserver
-from hil.control.pd import JointPD
-from hil.kinematics import BASES, fk, jacobian, kinematics_vectors, rig_kinematics
-from hil.metrics import evaluate_expectations, phase_metrics
-from hil.model import controller_model
-from hil.safety import SafetyLimits, SafetyMonitor
-from hil.setup import EXPECT_KEYS, PATH_SAMPLES, Setup, SetupError, load_setup
-from hil.standin import open_lockstep, plant_config, standin_config
+from drivers.rig import RigDescription
+from hil.dual_arm import start_rig
+from hil.loop.core import Loop, LoopConfig
+from hil.loop.process import LoopProcess
+from hil.loop.recorder import RecorderProcess, Trace, load_trace
+from hil.loop.ring import FIXED_COLUMNS, RingReader
+from hil.loop.states import RunState
+from hil.run_summary import TRACES, fault_of, run_line, summarize
+from hil.setup import Setup, SetupError, load_setup
+from hil.setup_controller import ControlStack, setup_parts
 
-TRACES = ("q", "qd", "qdd", "x", "xd", "x_true", "x_target", "tau", "delta", "f_v")
+__all__ = ["RunResult", "run_setup", "headless_run", "main", "ControlStack", "TRACES"]
 
-
-@njit(cache=True, error_model="numpy")
-def virtual_forces(x, xd, coupling, obstacles, f_v):
-    """Forces on each end-effector (N, 2 x 2) from the virtual impedance between them
-    (coupling: k_p, b_p, rest length, on-left, on-right) and from obstacles (k x 7: x, y,
-    influence radius, gain, on-left, on-right, payload line), hil.control.coordination."""
-    f_v[:] = 0.0
-    if coupling[0] > 0.0 or coupling[1] > 0.0:
-        fx, fy = inter_arm_force(x[0, 0], x[0, 1], x[1, 0], x[1, 1], xd[0, 0], xd[0, 1],
-                                 xd[1, 0], xd[1, 1], coupling[0], coupling[1], coupling[2])
-        if coupling[3] != 0.0:
-            f_v[0, 0] += fx
-            f_v[0, 1] += fy
-        if coupling[4] != 0.0:
-            f_v[1, 0] -= fx
-            f_v[1, 1] -= fy
-    for k in range(obstacles.shape[0]):
-        o = obstacles[k]
-        for a in range(2):
-            if o[4 + a] != 0.0:
-                fx, fy = repulsive_force(x[a, 0], x[a, 1], o[0], o[1], o[2], o[3])
-                f_v[a, 0] += fx
-                f_v[a, 1] += fy
-        if o[6] != 0.0:
-            flx, fly, frx, fry = payload_line_force(x[0, 0], x[0, 1], x[1, 0], x[1, 1],
-                                                    o[0], o[1], o[2], o[3])
-            f_v[0, 0] += flx
-            f_v[0, 1] += fly
-            f_v[1, 0] += frx
-            f_v[1, 1] += fry
-
-
-@njit(cache=True, error_model="numpy")
-def end_effector_state(kin, q, qd, x, xd):
-    """Both arms' end-effector positions (m) and velocities (m/s) into x, xd (2 x 2)."""
-    for a in range(2):
-        x[a, 0], x[a, 1] = fk(kin[a], q[a, 0], q[a, 1])
-        j11, j12, j21, j22 = jacobian(kin[a], q[a, 0], q[a, 1])
-        xd[a, 0] = j11 * qd[a, 0] + j12 * qd[a, 1]
-        xd[a, 1] = j21 * qd[a, 0] + j22 * qd[a, 1]
-
-
-class ControlStack:
-    """The control step of the loop: controller (+ observer) for both arms of a setup."""
-
-    def __init__(self, setup: Setup, kinematics, targets: np.ndarray, home_q: np.ndarray,
-                 lag: float):
-        c = setup.controller
-        self.kind = c.kind
-        self.models = [controller_model(c.model, c.inertia_factors) for _ in ARMS]
-        self.kin = kinematics_vectors(kinematics)
-        self.tau = np.zeros((2, 2))
-        self.x = np.zeros((2, 2))
-        self.xd = np.zeros((2, 2))
-        self.delta = np.zeros((2, 2))
-        self.f_v = np.zeros((2, 2))
-        self.coupling, self.obstacles = _virtual_parameters(setup)
-        self.virtual = setup.coupling is not None or bool(setup.obstacles)
-        self.observer = None
-        self.M = None
-        if c.kind == "pd":
-            # Appendix C gains from each joint's largest diagonal inertia (elbow straight).
-            inertia = np.array([np.diag(m.M([0.0, 0.0])) for m in self.models])
-            self.pd = JointPD.design(inertia, c.pd.zeta, c.pd.settling_time_s)
-            self.q_targets = np.array([[kinematics[a].ik(targets[p, a], setup.arms[a].elbow)
-                                        for a in range(2)] for p in range(len(targets))])
-            return
-        M = c.M
-        if M == "worst-case":
-            M = max(worst_case_mass(self.models[a], kinematics[a],
-                                    _segment_poses(kinematics[a], setup.arms[a].elbow,
-                                                   targets[:, a], home_q[a]))
-                    for a in range(2))
-        self.M = M
-        kind = ThreePartImpedance if c.kind == "three-part" else TwoPartImpedance
-        self.controller = kind(kinematics, self.models, M, c.K, c.B, c.compensation)
-        if setup.observer.enabled:
-            o = setup.observer
-            self.observer = PerturbationObserver(self.models, self.controller.comp,
-                                                 setup.period_s, o.gain, o.filter_hz or None,
-                                                 setup.predictor.enabled, lag)
-
-    def update(self, q, est, phase: int, x_d) -> np.ndarray:
-        """Torques (N m) for measured q, the estimator's qd/qdd and this tick's targets."""
-        if self.virtual or self.kind == "pd":
-            end_effector_state(self.kin, q, est.qd, self.x, self.xd)
-        if self.virtual:
-            virtual_forces(self.x, self.xd, self.coupling, self.obstacles, self.f_v)
-        if self.kind == "pd":
-            self.tau[:] = self.pd.torque(q, est.qd, self.q_targets[phase])
-            return self.tau
-        ctrl = self.controller
-        self.tau[:] = ctrl.update(q, est.qd, x_d, None, None, self.f_v)
-        self.x[:] = ctrl.x
-        self.xd[:] = ctrl.xd
-        if self.observer is not None:
-            self.tau += self.observer.update(q, est.qdd, ctrl.qdd_c)
-            self.delta[:] = self.observer.delta_used
-        return self.tau
-
-
-def _segment_poses(kin, elbow, targets, home_q):
-    """Joint poses along every straight phase segment of one arm (for the worst-case M)."""
-    poses = [home_q]
-    start = kin.fk(home_q)
-    for x in targets:
-        for s in np.linspace(0.0, 1.0, PATH_SAMPLES):
-            poses.append(kin.ik(start + s * (x - start), elbow))
-        start = x
-    return poses
+MAX_LOCKSTEP_RING = 1 << 17  # records: an unpaced lockstep run up to 131 s at 1 ms fits whole
 
 
 @dataclass
 class RunResult:
-    """Traces ([tick, arm, ...] arrays plus t and phase), summary dict, `[expect]` results."""
+    """Traces ([tick, arm, ...] arrays plus t and phase), summary dict, `[expect]` results,
+    and the loop's result (state, ticks, parameter log, transitions)."""
 
     setup: Setup
     traces: dict
     summary: dict
     expectations: list
+    loop: dict = field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
         return all(e["passed"] for e in self.expectations)
 
 
+def _meta(setup: Setup, mode: str, duration_s: float | None) -> dict:
+    return {"setup_name": setup.name, "setup": setup.to_dict(), "mode": mode,
+            "duration_s": duration_s if duration_s is not None else setup.total_duration_s}
+
+
 def run_setup(setup: Setup, *, duration_s: float | None = None,
               rig: RigDescription | None = None) -> RunResult:
-    """Run `setup` on a new in-process stand-in and judge it (see the module docstring)."""
-    rig = rig or RigDescription()
-    period = setup.period_s
-    p = setup.plant
-    payload = None if p.payload is None else (p.payload.stiffness, p.payload.damping,
-                                              p.payload.rest_length)
-    cfg = standin_config(rig, plant=plant_config(p.friction, p.extra_mass_kg, payload),
-                         seed=setup.seed, noise=setup.noise)
-    io, standin = open_lockstep(rig, cfg, period_s=period)
+    """Run `setup` on a new in-process stand-in, unpaced, and judge it."""
+    parts = setup_parts(setup, duration_s, rig)
+    config = LoopConfig(period_s=setup.period_s, paced=False,
+                        ring_capacity=parts.controller.n_ticks + 2, capture_rows=2)
+    loop = Loop(parts, config, meta=_meta(setup, "lockstep", duration_s))
     try:
-        io.configure()
-        m = io.start()
-        io.calibrate_accelerometers()
-        io.enable()
-        m = io.read()
-        return _run(setup, io, standin, m.q.copy(), duration_s, period)
+        result = loop.run()
+        reader = RingReader(loop.names["ring"])
+        try:
+            records = reader.read().records
+            trace = Trace(reader.columns, records, reader.symbols, reader.meta)
+        finally:
+            reader.close()
     finally:
-        io.disable()
-        io.close()
+        loop.close(unlink=True)
+    fault = fault_of(result.state, result.fault_reason, trace, setup.period_s)
+    summary, traces, expectations = summarize(setup, trace, fault)
+    return RunResult(setup, traces, summary, expectations, result.to_dict())
 
 
-def _run(setup, io, standin, home_q, duration_s, period):
-    kinematics = rig_kinematics()
-    start_x = np.array([kinematics[a].fk(home_q[a]) for a in range(2)])
-    targets = _targets(setup, start_x)
-    acc = setup.acceleration
-    est = ACCELERATION_SOURCES[acc.source](period, acc.filter_hz or None)
-    stack = ControlStack(setup, kinematics, targets, home_q, est.lag)
-    safety = SafetyMonitor(SafetyLimits(), np.array(BASES),
-                           [(*o.position, o.radius_m) for o in setup.obstacles] or None)
-    duration = duration_s if duration_s is not None else setup.total_duration_s
-    n = max(1, round(duration / period))
-    ends = np.cumsum([round(ph.duration_s / period) for ph in setup.phases])
-    phase_of = np.minimum(np.searchsorted(ends, np.arange(n), side="right"),
-                          len(setup.phases) - 1)
-    tr = {name: np.zeros((n, 2, 2)) for name in TRACES}
-    fault = None
-    done = n
-    for k in range(n):
-        m = io.read()  # read
-        est.update(m.q)  # estimate
-        ph = phase_of[k]  # control
-        tau = stack.update(m.q, est, ph, targets[ph])
-        reason = safety.check(k * period, m, est.qd, stack.x, tau)  # safety
-        tr["q"][k], tr["qd"][k], tr["qdd"][k] = m.q, est.qd, est.qdd
-        tr["x"][k], tr["xd"][k], tr["x_target"][k] = stack.x, stack.xd, targets[ph]
-        tr["tau"][k], tr["delta"][k], tr["f_v"][k] = tau, stack.delta, stack.f_v
-        tr["x_true"][k] = [standin.plant.ee_position(a) for a in range(2)]
-        if reason is not None:
-            fault = {"reason": reason[0], "detail": reason[1], "t_s": k * period}
-            done = k + 1
-            break
-        io.write(tau)  # write
-    traces = {name: v[:done] for name, v in tr.items()}
-    traces["t"] = np.arange(done) * period
-    traces["phase"] = phase_of[:done]
-    summary = _summary(setup, stack, traces, targets, ends, fault,
-                       safety.clamped, period)
-    return RunResult(setup, traces, summary,
-                     evaluate_expectations(setup.expect, summary, EXPECT_KEYS))
+# -- headless ----------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _children_print_to_stderr():
+    """Processes started in here get stderr as their stdout (fd level), so the JSON line is
+    all that `hil run --json` ever writes to stdout."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
-def _targets(setup, start_x):
-    """Per phase and arm the target position (an arm without one holds its previous)."""
-    out = np.zeros((len(setup.phases), 2, 2))
-    current = start_x.copy()
-    for i, ph in enumerate(setup.phases):
-        for a in range(2):
-            if ph.targets[a] is not None:
-                current[a] = ph.targets[a]
-        out[i] = current
-    return out
+def _log(msg: str):
+    print(f"hil run: {msg}", file=sys.stderr, flush=True)
 
 
-def _virtual_parameters(setup):
-    c = setup.coupling
-    coupling = np.zeros(5) if c is None else np.array(
-        [c.k_p, c.b_p, c.rest_length_m, "left" in c.arms, "right" in c.arms], dtype=np.float64)
-    obstacles = np.array([[*o.position, o.influence_m, o.gain_n_per_m, "left" in o.arms,
-                           "right" in o.arms, o.payload_line] for o in setup.obstacles],
-                         dtype=np.float64).reshape(-1, 7)
-    return coupling, obstacles
+def default_out_dir(setup: Setup, root: str = "runs") -> Path:
+    """`runs/<setup-name>-<YYYYmmdd-HHMMSS>` (a suffix when that exists already)."""
+    slug = re.sub(r"[^a-z0-9]+", "-", setup.name.lower()).strip("-") or "setup"
+    base = Path(root) / f"{slug}-{time.strftime('%Y%m%d-%H%M%S')}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = base.with_name(f"{base.name}-{k}")
+    return path
 
 
-def _summary(setup, stack, traces, targets, ends, fault, clamped, period):
-    t, x, xd = traces["t"], traces["x"], traces["xd"]
-    n = len(t)
-    phases = []
-    begin = 0
-    for i, ph in enumerate(setup.phases):
-        end = min(int(ends[i]), n)
-        if begin >= end:
-            break
-        arms = {}
-        for a, arm in enumerate(ARMS):
-            if ph.targets[a] is None:
-                continue
-            km = bm = None
-            if stack.M is not None:
-                minv = stack.controller.Minv[a]
-                km, bm = minv @ stack.controller.K[a], minv @ stack.controller.B[a]
-            arms[arm] = phase_metrics(t[begin:end], x[begin:end, a], xd[begin:end, a],
-                                      x[begin, a], targets[i, a], ph.tolerance_m, km, bm,
-                                      xd[begin, a])
-        phases.append({"name": ph.name, "t_start_s": begin * period, "arms": arms})
-        begin = end
-    return {
-        "setup": setup.name,
-        "controller": setup.controller.kind,
-        "model": stack.models[0].source,
-        "period_s": period,
-        "duration_s": n * period,
-        "ticks": n,
-        "M_kg": None if stack.M is None else np.asarray(stack.M).tolist(),
-        "observer": setup.observer.enabled,
-        "predictor": setup.predictor.enabled,
-        "saturated_ticks": int(clamped),
-        "fault": fault,
-        "phases": phases,
-    }
+def _empty_trace() -> Trace:
+    return Trace(list(FIXED_COLUMNS), np.zeros((0, len(FIXED_COLUMNS))), [], {})
 
 
-# -- the command line -------------------------------------------------------------------------
-def _format(result: RunResult) -> str:
-    s = result.summary
+def _wait_recorder(rec: RecorderProcess, timeout_s: float):
+    """Until the recorder has attached to the ring and written the trace file's header."""
+    end = time.monotonic() + timeout_s
+    while True:
+        with contextlib.suppress(FileNotFoundError), open(rec.path, "rb") as f:
+            if b"\n" in f.read(1 << 20):
+                return
+        if not rec.process.is_alive():
+            raise RuntimeError(f"the recorder exited (code {rec.process.exitcode}) before "
+                               "writing the trace header")
+        if time.monotonic() > end:
+            raise TimeoutError(f"the recorder wrote no trace header within {timeout_s} s")
+        time.sleep(0.01)
+
+
+def _wait_loop(loop: LoopProcess, bound_s: float) -> float | None:
+    """Join the loop within `bound_s` (past it ask it to stop, then kill it); returns when its
+    `ended` event came (time.monotonic()), None if it never did."""
+    end, ended = time.monotonic() + bound_s, None
+    try:
+        client = loop.client()
+    except (FileNotFoundError, ValueError):  # the loop never created its segments
+        client = None
+    while loop.process.is_alive() and time.monotonic() < end:
+        if client is not None and ended is None and any(
+                m.get("event") == "ended" for m in client.replies()):
+            ended = time.monotonic()
+        loop.process.join(0.01)
+    if loop.process.is_alive():
+        _log(f"the loop is still running after {bound_s:.0f} s: stopping it")
+        with contextlib.suppress(Exception):
+            client.send("stop")
+        loop.process.join(10)
+    loop.kill()
+    return ended
+
+
+def headless_run(setup: Setup, out_dir: Path, duration_s: float | None = None,
+                 connection: dict | None = None, paced: bool = False,
+                 sim_args: tuple | None = None) -> dict:
+    """One run with the loop and the recorder in their own processes; returns the JSON line.
+
+    connection None: lockstep (the stand-in inside the loop process; `paced` paces it to real
+    time). Otherwise free against those links (`hil sim`'s JSON line or a rig's); with
+    `sim_args` a `hil sim` child is started for the run (powered up at the setup's `[start]`)
+    and its connection used.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "setup.json").write_text(json.dumps(setup.to_dict(), indent=1))
+    trace_path, result_path = out_dir / "trace.htr", out_dir / "loop.json"
+    period = setup.period_s
+    seconds = duration_s if duration_s is not None else setup.total_duration_s
+    n = max(1, round(seconds / period))
+    sim = None
+    with contextlib.ExitStack() as stack:
+        if sim_args is not None:
+            from hil.sim import SimProcess
+
+            if setup.start is not None:  # the stand-in powers up at the setup's start
+                rig_file = out_dir / "sim-rig.json"
+                rig_file.write_text(json.dumps(start_rig(RigDescription(), setup).to_dict()))
+                sim_args = (*sim_args, "--rig", str(rig_file))
+            sim = stack.enter_context(SimProcess(tuple(sim_args)))
+            connection = sim.connection
+            _log(f"started hil sim {' '.join(sim_args)} (pid {sim.proc.pid})")
+        free = connection is not None
+        mode = "free" if free else "lockstep"
+        if free:
+            factory = "hil.setup_controller:free_parts"
+            kwargs = {"setup": setup.to_dict(), "connection": connection,
+                      "duration_s": duration_s}
+            ring = LoopConfig.ring_capacity
+        else:
+            factory = "hil.setup_controller:lockstep_parts"
+            kwargs = {"setup": setup.to_dict(), "duration_s": duration_s}
+            ring = LoopConfig.ring_capacity if paced else max(
+                LoopConfig.ring_capacity, min(n + 64, MAX_LOCKSTEP_RING))
+        config = LoopConfig(period_s=period, paced=paced or free, ring_capacity=ring,
+                            wait_for_start_s=120.0)
+        loop = LoopProcess(factory, kwargs, config, result_path=str(result_path),
+                           meta=dict(_meta(setup, mode, duration_s), paced=paced or free))
+        rec = rec_summary = None
+        wall = 0.0
+        try:
+            with _children_print_to_stderr():
+                loop.start()
+            try:
+                # The recorder starts while the loop configures (its start-up would otherwise
+                # take the CPU from the first ticks) and has attached before tick 0.
+                state = loop.wait_state((RunState.CONFIGURING, RunState.ARMED), timeout=180)
+                with _children_print_to_stderr():
+                    rec = RecorderProcess(loop.names["ring"], str(trace_path))
+                _log(f"{setup.name!r}: {mode}{', paced' if paced or free else ''}, loop pid "
+                     f"{loop.pid}, segments {loop.prefix}_*, recorder pid {rec.process.pid}, "
+                     f"trace {trace_path}")
+                state = loop.wait_state((RunState.ARMED,), timeout=180)
+                _wait_recorder(rec, 60)
+            except (RuntimeError, TimeoutError) as exc:
+                _log(str(exc))
+                state = None
+            if state is RunState.ARMED:
+                t0 = time.monotonic()
+                reply = loop.client().request("start", timeout=30)
+                if not reply["ok"]:
+                    _log(f"start refused: {reply['reason']}")
+                bound = (2e-3 * n + 120) if not (paced or free) else (2 * seconds + 120)
+                ended = _wait_loop(loop, bound)
+                wall = (ended if ended is not None else time.monotonic()) - t0
+            else:
+                _wait_loop(loop, 30)
+            if rec is not None:
+                rec_summary = rec.wait(120)
+        except KeyboardInterrupt:
+            _log("interrupted: stopping the loop")
+            with contextlib.suppress(Exception):
+                loop.client().send("stop")
+            _wait_loop(loop, 10)
+            if rec is not None:
+                with contextlib.suppress(TimeoutError):
+                    rec_summary = rec.wait(30)
+        finally:
+            if rec is not None:
+                rec.kill()
+            exitcode = loop.process.exitcode if loop.process is not None else None
+            loop.cleanup()
+    if result_path.exists():
+        result = json.loads(result_path.read_text())
+        state_label, reason = result["state"], result["fault_reason"]
+    else:
+        result = None
+        state_label = "faulted"
+        reason = ("loop process killed by signal " + str(-exitcode)
+                  if exitcode is not None and exitcode < 0
+                  else f"loop process exited with code {exitcode} without a result")
+    trace = load_trace(str(trace_path)) if trace_path.exists() else _empty_trace()
+    fault = fault_of(state_label, reason, trace, period)
+    summary, traces, expectations = summarize(setup, trace, fault)
+    sim_time = summary["ticks"] * period
+    line = run_line(setup, summary, traces, expectations, trace, state_label, mode=mode,
+                    paced=paced or free, wall_s=wall,
+                    realtime_factor=sim_time / wall if wall > 0 else None,
+                    late_ticks_loop=None if result is None else result["late_ticks"],
+                    recorder=rec_summary and {k: rec_summary[k] for k in
+                                              ("records", "lost", "end")},
+                    param_changes=None if result is None else result["param_log"],
+                    trace_file=str(trace_path) if trace_path.exists() else None,
+                    out_dir=str(out_dir))
+    (out_dir / "summary.json").write_text(json.dumps(line, indent=1))
+    return line
+
+
+# -- the command line ----------------------------------------------------------------------------
+def _format(line: dict) -> str:
+    s = line["summary"]
     lines = [f"setup {s['setup']!r}: {s['controller']} controller, model {s['model']}, "
              f"period {s['period_s'] * 1e3:g} ms, {s['duration_s']:.3f} s "
              f"({s['ticks']} ticks)",
              f"observer {'on' if s['observer'] else 'off'}, predictor "
              f"{'on' if s['predictor'] else 'off'}; M = {s['M_kg']}; torque saturated on "
-             f"{s['saturated_ticks']} ticks"]
+             f"{s['saturated_ticks']} ticks",
+             f"{line['status']}: {line['mode']}{' paced' if line['paced'] else ''}, "
+             f"{line['ticks']} loop ticks, {line['late_ticks']} late, {line['overruns']} "
+             f"overruns; compute p50/p99/max {_us(line['compute_us'])} us; trace "
+             f"{line['trace_file']}"]
     if s["fault"]:
         lines.append(f"FAULT at {s['fault']['t_s']:.3f} s: {s['fault']['reason']} "
                      f"({s['fault']['detail']})")
@@ -312,45 +298,103 @@ def _format(result: RunResult) -> str:
                          f"{'yes' if m['reached'] else 'no':>9}"
                          f"{m['path_deviation_m'] * 1e3:>13.2f}{track:>10}"
                          f"{m['peak_speed_mps']:>10.3f}")
-    for e in result.expectations:
+    for e in line["expect"]["checks"]:
         lines.append(f"expect {e['key']} = {e['limit']}: got {e['value']} -> "
                      f"{'PASS' if e['passed'] else 'FAIL'}")
     return "\n".join(lines)
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+def _us(p: dict) -> str:
+    return "/".join("-" if p[k] is None else f"{p[k]:.0f}" for k in ("p50", "p99", "max"))
+
+
+def parse_rig(text: str | None) -> tuple[str, dict | None]:
+    """`--rig`: ("lockstep", None), ("sim", None) or ("free", connection) from a JSON object
+    (the line `hil sim` prints) given inline or in a file."""
+    if text is None or text == "lockstep":
+        return "lockstep", None
+    if text == "sim":
+        return "sim", None
+    try:
+        raw = text if text.lstrip().startswith("{") else Path(text).read_text()
+        connection = json.loads(raw)
+    except OSError as exc:
+        raise ValueError(f"--rig {text!r}: not lockstep, sim, a JSON connection or a file "
+                         f"holding one ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--rig: the connection is not JSON ({exc})") from None
+    if not isinstance(connection, dict) or "bridge" not in connection:
+        raise ValueError("--rig: a connection is a JSON object with at least a 'bridge' link "
+                         "(what `hil sim` prints)")
+    return "free", connection
+
+
+def sim_args_for(setup: Setup) -> tuple:
+    """`hil sim` arguments giving the stand-in process the setup's seed, noise and friction."""
+    args = ["--seed", str(setup.seed), "--period", "0.001"]
+    if not setup.noise:
+        args.append("--no-noise")
+    if not setup.plant.friction:
+        args.append("--no-friction")
+    p = setup.plant
+    if p.payload is not None or any(p.extra_mass_kg):
+        _log("hil sim models neither a payload nor extra masses: this free run's plant has "
+             "neither (lockstep runs have them)")
+    return tuple(args)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hil run", description=__doc__.splitlines()[0])
+    p.add_argument("setup", help="setup file (.toml or .json)")
+    p.add_argument("--rig", default="lockstep",
+                   help="lockstep (default: the stand-in inside the loop process), sim (start "
+                        "a `hil sim` for this run), or the connection JSON `hil sim` prints "
+                        "(inline or a file): a free run against it")
+    p.add_argument("--duration", type=float, default=None,
+                   help="run this many seconds instead of the setup's duration")
+    p.add_argument("--out", type=Path, default=None,
+                   help="directory for the trace and the summary (default runs/<setup>-<time>)")
+    p.add_argument("--paced", action="store_true", help="lockstep paced to real time")
+    p.add_argument("--json", action="store_true",
+                   help="print exactly one JSON line on stdout (logs go to stderr)")
+    return p
 
 
 def main(argv=None) -> int:
-    """`hil run SETUP [--duration S] [--json]`: 0 if every expectation passed, 1 if one
-    failed or the run faulted, 2 for a setup that does not validate."""
-    parser = argparse.ArgumentParser(prog="hil run", description=__doc__.splitlines()[0])
-    parser.add_argument("setup", help="setup file (.toml or .json)")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="run this many seconds instead of the setup's duration")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-    args = parser.parse_args(argv)
+    """`hil run`: exit 0 when the run ended done (or with the fault `[expect]` names) and
+    every expectation passed, 1 otherwise, 2 for a setup or an argument that is refused."""
+    args = parser().parse_args(argv)
+    out = sys.stdout
+
+    def refuse(field_name: str, reason: str) -> int:
+        print(f"hil run: {field_name}: {reason}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"status": "invalid", "field": field_name, "reason": reason,
+                              "setup_file": str(args.setup)}), file=out, flush=True)
+        return 2
+
     try:
         setup = load_setup(args.setup)
-    except (SetupError, OSError) as exc:
-        print(f"hil run: {args.setup}: {exc}", file=sys.stderr)
-        return 2
+    except SetupError as exc:
+        return refuse(exc.field, exc.reason)
+    except OSError as exc:
+        return refuse(str(args.setup), exc.strerror or str(exc))
     if args.duration is not None and not args.duration > 0:
-        print("hil run: --duration must be > 0", file=sys.stderr)
-        return 2
-    result = run_setup(setup, duration_s=args.duration)
+        return refuse("--duration", f"must be > 0, got {args.duration}")
+    try:
+        mode, connection = parse_rig(args.rig)
+    except ValueError as exc:
+        return refuse("--rig", str(exc).removeprefix("--rig: "))
+    out_dir = args.out if args.out is not None else default_out_dir(setup)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        line = headless_run(setup, out_dir, args.duration, connection, args.paced,
+                            sim_args_for(setup) if mode == "sim" else None)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if args.json:
-        print(json.dumps(_jsonable({"summary": result.summary,
-                                    "expectations": result.expectations,
-                                    "passed": result.passed}), indent=2))
+        print(json.dumps(line, allow_nan=False), file=out, flush=True)
     else:
-        print(_format(result))
-    ok = result.passed and (result.summary["fault"] is None or "fault" in setup.expect)
-    return 0 if ok else 1
+        print(_format(line), file=out)
+    return 0 if line["passed"] else 1
+

@@ -8,6 +8,13 @@ unknown keys (at every level), wrong types, M, B or K not symmetric positive def
 condition of the stability theorem, 5.2.1), targets out of reach, at or whose straight path
 passes near a singular configuration, a period outside 0.1-20 ms, and so on. Sections are
 tables, so a later issue adds its own (e.g. estimators) without touching the others.
+
+The dual-arm keys of thesis 5.2 (docs/dual-arm.md): `[start]` (where the arms stand when
+the counters are cleared), per phase `grasped` (the string is held: the virtual impedance
+acts and the distance metrics count) and `advance` ("reached": a sequential phase that ends
+when its targets are reached, 5.2.2), `coupling.damper` ("along-line": a string's damper),
+per obstacle `nearest` (only the nearest end-effector is repelled), and per-arm
+`[expect.left]` / `[expect.right]` tables.
 """
 
 import json
@@ -20,24 +27,46 @@ import numpy as np
 
 from drivers.rig import ARMS, HOME_POSE
 from hil.acceleration import ACCELERATION_SOURCES
+from hil.collision import arm_clearance
 from hil.control.impedance import COMPENSATION_TERMS, spd_matrix
-from hil.kinematics import rig_kinematics
+from hil.kinematics import BASES, rig_kinematics
 from hil.model import MODEL_SOURCES
+from hil.safety import SafetyLimits
 
 CONTROLLER_KINDS = ("pd", "two-part", "three-part")
 PERIOD_RANGE_S = (1e-4, 20e-3)  # 0.1 .. 20 ms
 SINGULARITY_MARGIN_M = 0.01  # targets and straight paths keep this far from singular circles
 PATH_SAMPLES = 50  # points checked along each straight phase segment
-EXPECT_KEYS = {
-    # key: (metric, "max" | "min" | "equal")
+ADVANCE_KINDS = ("time", "reached")  # a phase ends after its duration, or once reached
+# The virtual impedance's damper: on the relative velocity (eq. 5-28), or along the line
+# between the end-effectors only (a string's damper, 5.2.2).
+DAMPER_KINDS = ("relative-velocity", "along-line")
+# Per arm and phase (the worst over every arm and phase with a target; in [expect.left] or
+# [expect.right] over that arm only): key -> (metric, "max" | "min" | "equal").
+ARM_EXPECT_KEYS = {
     "final_error_max_m": ("final_error_m", "max"),
+    "final_error_min_m": ("final_error_m", "min"),
     "path_deviation_max_m": ("path_deviation_m", "max"),
+    "path_deviation_min_m": ("path_deviation_m", "min"),
     "tracking_error_max_m": ("tracking_error_m", "max"),
     "peak_speed_min_mps": ("peak_speed_mps", "min"),
     "peak_speed_max_mps": ("peak_speed_mps", "max"),
     "reached": ("reached", "equal"),
+}
+EXPECT_KEYS = {
+    **ARM_EXPECT_KEYS,
     "saturated_ticks_max": ("saturated_ticks", "max"),
     "fault": ("fault", "equal"),
+    # Run-wide dual-arm metrics (summary["dual_arm"], hil.dual_arm), over grasped phases.
+    "distance_variation_max_frac": ("distance_variation_frac", "max"),
+    "distance_shortfall_min_m": ("distance_shortfall_m", "min"),
+    "distance_shortfall_max_m": ("distance_shortfall_m", "max"),
+    "sag_min_m": ("sag_m", "min"),
+    "sag_max_m": ("sag_m", "max"),
+    "clearance_min_m": ("clearance_m", "min"),
+    "string_clearance_min_m": ("string_clearance_m", "min"),
+    "link_clearance_min_m": ("link_clearance_m", "min"),
+    "arm_clearance_min_m": ("arm_clearance_m", "min"),
 }
 
 
@@ -98,6 +127,8 @@ class Phase:
     duration_s: float
     targets: tuple  # per arm: (x, y) or None (hold the previous target)
     tolerance_m: float = 0.005
+    grasped: bool = True  # the string is held: [coupling] acts, distance metrics count
+    advance: str = "time"  # "reached": ends once every target of it is within tolerance
 
 
 @dataclass(frozen=True)
@@ -120,6 +151,7 @@ class CouplingSetup:
     b_p: float  # N s/m
     rest_length_m: float
     arms: tuple = ARMS
+    damper: str = "relative-velocity"  # or "along-line" (DAMPER_KINDS)
 
 
 @dataclass(frozen=True)
@@ -130,6 +162,7 @@ class ObstacleSetup:
     gain_n_per_m: float = 0.0
     arms: tuple = ARMS
     payload_line: bool = False
+    nearest: bool = False  # only the listed end-effector nearest to it is repelled (5.2.2)
 
 
 @dataclass(frozen=True)
@@ -149,6 +182,7 @@ class Setup:
     plant: PlantSetup = field(default_factory=PlantSetup)
     coupling: CouplingSetup | None = None
     obstacles: tuple = ()
+    start: tuple | None = None  # per arm (x, y) or None (the home pose); hil.dual_arm
     expect: dict = field(default_factory=dict)
 
     @property
@@ -180,7 +214,7 @@ def setup_from_dict(data: dict) -> Setup:
     """Validate plain data and build the Setup; SetupError names the first bad field."""
     top = _table(data, "", {"name", "description", "period_s", "duration_s", "seed", "noise",
                             "arms", "controller", "observer", "predictor", "acceleration",
-                            "phases", "plant", "coupling", "obstacles", "expect"})
+                            "phases", "plant", "coupling", "obstacles", "start", "expect"})
     period = _number(top, "period_s", None, "", positive=True)
     if not PERIOD_RANGE_S[0] <= period <= PERIOD_RANGE_S[1]:
         raise SetupError("period_s", f"must be within 0.1-20 ms, got {period * 1e3:g} ms")
@@ -197,7 +231,8 @@ def setup_from_dict(data: dict) -> Setup:
     coupling = _coupling(top["coupling"]) if "coupling" in top else None
     obstacles = tuple(_obstacle(o, f"obstacles[{i}]")
                       for i, o in enumerate(_list(top, "obstacles", "")))
-    phases = _phases(top, arms, obstacles)
+    start = _start(top["start"], arms, obstacles) if "start" in top else None
+    phases = _phases(top, arms, obstacles, start, plant)
     duration = top.get("duration_s")
     if duration is not None:
         duration = _number(top, "duration_s", None, "", positive=True)
@@ -206,7 +241,7 @@ def setup_from_dict(data: dict) -> Setup:
                   description=_str(top, "description", "", ""), duration_s=duration,
                   seed=_int(top, "seed", 0, ""), noise=_bool(top, "noise", True, ""),
                   observer=observer, predictor=predictor, acceleration=acceleration,
-                  plant=plant, coupling=coupling, obstacles=obstacles,
+                  plant=plant, coupling=coupling, obstacles=obstacles, start=start,
                   expect=_expect(top.get("expect", {})))
     return setup
 
@@ -315,35 +350,88 @@ def _plant(data):
 
 def _coupling(data):
     w = "coupling"
-    t = _table(data, w, {"k_p", "b_p", "rest_length_m", "arms"})
+    t = _table(data, w, {"k_p", "b_p", "rest_length_m", "arms", "damper"})
     return CouplingSetup(_number(t, "k_p", None, w, nonneg=True),
                          _number(t, "b_p", None, w, nonneg=True),
                          _number(t, "rest_length_m", None, w, nonneg=True),
-                         _arm_list(t, w))
+                         _arm_list(t, w),
+                         _choice(t, "damper", DAMPER_KINDS, "relative-velocity", w))
 
 
 def _obstacle(data, w):
     t = _table(data, w, {"position", "radius_m", "influence_m", "gain_n_per_m", "arms",
-                         "payload_line"})
+                         "payload_line", "nearest"})
     if "position" not in t:
         raise SetupError(f"{w}.position", "missing")
     return ObstacleSetup(tuple(float(v) for v in _vector(t["position"], f"{w}.position")),
                          _number(t, "radius_m", 0.0, w, nonneg=True),
                          _number(t, "influence_m", 0.0, w, nonneg=True),
                          _number(t, "gain_n_per_m", 0.0, w, nonneg=True),
-                         _arm_list(t, w), _bool(t, "payload_line", False, w))
+                         _arm_list(t, w), _bool(t, "payload_line", False, w),
+                         _bool(t, "nearest", False, w))
 
 
-def _phases(top, arms, obstacles):
+def start_positions(start) -> list:
+    """Each arm's end-effector position (m) when the run starts: `start` or the home pose."""
+    kins = rig_kinematics()
+    return [np.array(start[a]) if start is not None and start[a] is not None
+            else kins[a].fk(HOME_POSE[arm]) for a, arm in enumerate(ARMS)]
+
+
+def _start(data, arms, obstacles):
+    """[start]: where each listed arm's end-effector stands when the counters are cleared
+    (the operator puts the arms there, as on the thesis's rig); others start at home."""
+    w = "start"
+    t = _table(data, w, set(ARMS))
+    kins = rig_kinematics()
+    limits = SafetyLimits()
+    out = []
+    q = []
+    for a, arm in enumerate(ARMS):
+        if arm not in t:
+            out.append(None)
+            q.append(HOME_POSE[arm])
+            continue
+        where = f"{w}.{arm}"
+        x = _vector(t[arm], where)
+        _check_target(kins[a], arms[a].elbow, x, x, where, obstacles, arm, "start")
+        qa = kins[a].ik(x, arms[a].elbow)
+        if np.any(qa < limits.q_min[a]) or np.any(qa > limits.q_max[a]):
+            raise SetupError(where, f"{x.tolist()} m needs q = {np.round(qa, 3).tolist()} rad "
+                                    f"with elbow {arms[a].elbow:+d}, outside the joint limits "
+                                    f"{limits.q_min[a]}..{limits.q_max[a]}")
+        out.append((float(x[0]), float(x[1])))
+        q.append(qa)
+    clearance = _arm_clearance(np.array(q, dtype=np.float64), limits)
+    if clearance < limits.min_arm_clearance_m:
+        raise SetupError(w, f"the arms' links overlap at the start pose (clearance "
+                            f"{clearance * 1e3:.1f} mm)")
+    return tuple(out)
+
+
+def _arm_clearance(q, limits) -> float:
+    """Clearance (m) between the two arms' links at joint pose q (2 x 2)."""
+    return float(arm_clearance(limits.link.vector(), np.array(BASES, dtype=np.float64), q,
+                               np.zeros((4, 4))))
+
+
+def _phases(top, arms, obstacles, start, plant):
     items = _list(top, "phases", "")
     if not items:
         raise SetupError("phases", "at least one phase with a target is needed")
     kins = rig_kinematics()
-    previous = [kins[a].fk(HOME_POSE[arm]) for a, arm in enumerate(ARMS)]
+    previous = start_positions(start)
     out = []
     for i, data in enumerate(items):
         w = f"phases[{i}]"
-        t = _table(data, w, {"name", "duration_s", "tolerance_m", *ARMS})
+        t = _table(data, w, {"name", "duration_s", "tolerance_m", "grasped", "advance",
+                             *ARMS})
+        grasped = _bool(t, "grasped", True, w)
+        if not grasped and plant.payload is not None:
+            raise SetupError(f"{w}.grasped", "the stand-in's string ([plant.payload]) is held "
+                                             "for the whole run and cannot be released; a "
+                                             "string grasped later is a [coupling] with "
+                                             "grasped = false before the grasp")
         targets = []
         for a, arm in enumerate(ARMS):
             if arm not in t:
@@ -356,18 +444,20 @@ def _phases(top, arms, obstacles):
         out.append(Phase(name=_str(t, "name", f"phase {i}", w),
                          duration_s=_number(t, "duration_s", None, w, positive=True),
                          targets=tuple(targets),
-                         tolerance_m=_number(t, "tolerance_m", 0.005, w, positive=True)))
+                         tolerance_m=_number(t, "tolerance_m", 0.005, w, positive=True),
+                         grasped=grasped,
+                         advance=_choice(t, "advance", ADVANCE_KINDS, "time", w)))
     return tuple(out)
 
 
-def _check_target(kin, elbow, start, x, where, obstacles, arm):
+def _check_target(kin, elbow, start, x, where, obstacles, arm, what="target"):
     d = kin.singularity_distance(x)
     if d < 0:
-        raise SetupError(where, f"target {x.tolist()} m is out of reach: "
+        raise SetupError(where, f"{what} {x.tolist()} m is out of reach: "
                                 f"{kin.base_distance(x):.4f} m from the {arm} base, which "
                                 f"reaches {abs(kin.l1 - kin.l2):.4f}..{kin.l1 + kin.l2:.4f} m")
     if d < SINGULARITY_MARGIN_M:
-        raise SetupError(where, f"target {x.tolist()} m is at a singular configuration: "
+        raise SetupError(where, f"{what} {x.tolist()} m is at a singular configuration: "
                                 f"{d * 1e3:.1f} mm from a singular circle (J not invertible "
                                 f"there; keep >= {SINGULARITY_MARGIN_M * 1e3:g} mm)")
     for s in np.linspace(0.0, 1.0, PATH_SAMPLES):
@@ -379,27 +469,33 @@ def _check_target(kin, elbow, start, x, where, obstacles, arm):
     kin.ik(x, elbow)
     for k, o in enumerate(obstacles):
         if math.dist(o.position, x) <= o.radius_m:
-            raise SetupError(where, f"target {x.tolist()} m is inside obstacle {k}")
+            raise SetupError(where, f"{what} {x.tolist()} m is inside obstacle {k}")
 
 
-def _expect(data):
-    t = _table(data, "expect", set(EXPECT_KEYS))
+def _expect(data, where_t="expect", keys=EXPECT_KEYS):
+    """[expect], with [expect.left] / [expect.right] holding per-arm keys for that arm."""
+    arm_tables = set(ARMS) if keys is EXPECT_KEYS else set()
+    t = _table(data, where_t, set(keys) | arm_tables)
     out = {}
     for key, value in t.items():
-        where = f"expect.{key}"
-        if key == "reached":
-            out[key] = _bool(t, key, True, "expect")
+        where = f"{where_t}.{key}"
+        if key in arm_tables:
+            out[key] = _expect(value, where, ARM_EXPECT_KEYS)
+        elif key == "reached":
+            out[key] = _bool(t, key, True, where_t)
         elif key == "fault":
             if value is not False and not isinstance(value, str):
                 raise SetupError(where, f"must be false (no fault) or a fault reason, got "
                                         f"{value!r}")
             out[key] = value
         elif key == "saturated_ticks_max":
-            out[key] = _int(t, key, 0, "expect")
+            out[key] = _int(t, key, 0, where_t)
             if out[key] < 0:
                 raise SetupError(where, f"must be >= 0, got {out[key]}")
+        elif key.endswith("clearance_min_m"):
+            out[key] = _number(t, key, None, where_t)  # negative: overlap allowed (reported)
         else:
-            out[key] = _number(t, key, None, "expect", nonneg=True)
+            out[key] = _number(t, key, None, where_t, nonneg=True)
     return out
 
 
@@ -519,12 +615,16 @@ def _plain(obj):
             out["coupling"] = d["coupling"]
         if obj.obstacles:
             out["obstacles"] = d["obstacles"]
+        if obj.start is not None:
+            out["start"] = {arm: list(x) for arm, x in zip(ARMS, obj.start, strict=True)
+                            if x is not None}
         return _lists(out)
     raise TypeError(type(obj))
 
 
 def _phase_plain(p):
-    out = {"name": p.name, "duration_s": p.duration_s, "tolerance_m": p.tolerance_m}
+    out = {"name": p.name, "duration_s": p.duration_s, "tolerance_m": p.tolerance_m,
+           "grasped": p.grasped, "advance": p.advance}
     for arm, x in zip(ARMS, p.targets, strict=True):
         if x is not None:
             out[arm] = list(x)

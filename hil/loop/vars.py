@@ -1,10 +1,12 @@
 """`hil vars SETUP`: the symbol table a run of SETUP would have (TRACE30's .MAP), as text or
-JSON. SETUP is `demo` (the joint PD on the in-process stand-in) or a loop factory
-"module:function" (returning hil.loop.core.LoopParts); experiment setups plug in here once the
-runner has a factory for them."""
+JSON: every signal and parameter with its unit, range and access (rw: a live parameter).
+SETUP is a setup file (.toml or .json, hil.setup; the table of its lockstep run), `demo` (the
+joint PD on the in-process stand-in) or a loop factory "module:function" (returning
+hil.loop.core.LoopParts)."""
 
 import argparse
 import sys
+from pathlib import Path
 
 from hil.loop.core import Loop, LoopConfig
 from hil.loop.process import build_parts
@@ -12,15 +14,25 @@ from hil.loop.process import build_parts
 BUILTIN = {"demo": "hil.loop.joint_pd:lockstep_demo"}
 
 
+def parts_for(spec: str):
+    """LoopParts for a setup file, a built-in name or a factory; SetupError / ValueError
+    when it cannot be built."""
+    if spec.endswith((".toml", ".json")) or Path(spec).is_file():
+        from hil.setup import load_setup
+        from hil.setup_controller import setup_parts
+
+        return setup_parts(load_setup(spec))
+    return build_parts(BUILTIN.get(spec, spec))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="hil vars", description=__doc__.splitlines()[0])
-    ap.add_argument("setup", help="demo, or a loop factory module:function")
+    ap.add_argument("setup", help="a setup file, demo, or a loop factory module:function")
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
-    factory = BUILTIN.get(args.setup, args.setup)
     try:
-        parts = build_parts(factory)
-    except (ImportError, AttributeError, ValueError, TypeError) as exc:
+        parts = parts_for(args.setup)
+    except (ImportError, AttributeError, ValueError, TypeError, OSError) as exc:
         print(f"hil vars: cannot build {args.setup!r}: {exc}", file=sys.stderr)
         return 2
     loop = Loop(parts, LoopConfig(ring_capacity=2, capture_rows=1))
