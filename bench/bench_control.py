@@ -7,21 +7,20 @@ call by call with perf_counter_ns; we print the median and the 99th percentile i
 two-part/three-part ratio is printed twice: for the Python-callable blocks (what the loop
 pays, dominated by the call into compiled code) and for the compiled kernels alone (called
 in a compiled loop, so the arithmetic is all that is timed: the thesis's Table 5-1 claim of
-about 50 % saving is about that arithmetic).
+about 50 % saving is about that arithmetic). `hil bench` measures the same configurations
+and the full stack in one run with the loop's figures; this script prints the finer split.
 """
 
 import argparse
-import gc
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil.acceleration import SecondDifference  # noqa: E402
+from hil.bench import kernel_times, states, time_calls  # noqa: E402
 from hil.control.impedance import (  # noqa: E402
     ThreePartImpedance,
     TwoPartImpedance,
@@ -32,55 +31,6 @@ from hil.control.observer import PerturbationObserver  # noqa: E402
 from hil.control.pd import JointPD  # noqa: E402
 from hil.kinematics import rig_kinematics  # noqa: E402
 from hil.model import controller_model  # noqa: E402
-
-
-def states(n, seed=0):
-    rng = np.random.default_rng(seed)
-    q = np.array([[1.9, -1.6], [1.24, 1.6]]) + rng.uniform(-0.4, 0.4, (n, 2, 2))
-    qd = rng.uniform(-3, 3, (n, 2, 2))
-    qdd = rng.uniform(-50, 50, (n, 2, 2))
-    return q, qd, qdd
-
-
-def time_calls(fn, n):
-    """Per-call times (us) of fn(k) for k in range(n), after a warm-up."""
-    for k in range(min(n, 1000)):
-        fn(k)
-    out = np.empty(n)
-    clock = time.perf_counter_ns
-    gc.disable()
-    try:
-        for k in range(n):
-            t0 = clock()
-            fn(k)
-            out[k] = clock() - t0
-    finally:
-        gc.enable()
-    return out / 1e3
-
-
-@njit(cache=True)
-def _kernel_loop(kernel, reps, kin, coef, comp, Minv, K, B, q, qd, x_d, z, tau, qdd_c, x, xd):
-    n = q.shape[0]
-    for r in range(reps):
-        kernel(kin, coef, comp, Minv, K, B, q[r % n], qd[r % n], x_d, z, z, z, tau, qdd_c, x, xd)
-
-
-def kernel_times(pairs, q, qd, x_d, reps=500_000, rounds=7):
-    """Best-of-rounds mean time (us) of one evaluation (both arms) of each (controller,
-    kernel) inside a compiled loop; the kernels take turns so that load on the machine hits
-    them alike."""
-    z = np.zeros((2, 2))
-    args = [(c.kin, c.coef, c.comp, c.Minv, c.K, c.B, q, qd, x_d, z, c.tau, c.qdd_c, c.x, c.xd)
-            for c, _ in pairs]
-    best = [np.inf] * len(pairs)
-    for _ in range(rounds):
-        for i, (_, kernel) in enumerate(pairs):
-            _kernel_loop(kernel, 10, *args[i])
-            t0 = time.perf_counter_ns()
-            _kernel_loop(kernel, reps, *args[i])
-            best[i] = min(best[i], (time.perf_counter_ns() - t0) / reps / 1e3)
-    return best
 
 
 def main(argv=None) -> int:

@@ -13,6 +13,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hil.bench import smooth_inputs  # noqa: E402
 from hil.estimation.accel_from_accelerometer import accelerometer_step  # noqa: E402
 from hil.estimation.ekf_dynamic import ekfd_step  # noqa: E402
 from hil.estimation.ekf_kinematic import ekfk_step  # noqa: E402
@@ -21,22 +22,6 @@ from hil.estimation.identification import identify_step  # noqa: E402
 from hil.estimation.linear_import import LinearBlock, linear_step  # noqa: E402
 from hil.estimation.second_difference import second_difference_step  # noqa: E402
 from hil.estimation.settings import EstimationSettings  # noqa: E402
-
-
-def inputs(n, period_s):
-    """Smooth joint motion with accelerometer readings consistent with it, [tick, arm, joint]."""
-    t = np.arange(n) * period_s
-    q = np.zeros((n, 2, 2))
-    for a, (b1, b2) in enumerate(((0.9, 1.6), (2.2, -1.6))):
-        q[:, a, 0] = b1 + 0.2 * np.sin(2 * np.pi * 0.7 * t)
-        q[:, a, 1] = b2 + 0.3 * np.sin(2 * np.pi * 1.1 * t + 0.5)
-    accel = np.zeros((n, 2, 2))
-    accel[:, :, 0] = 0.5 * np.sin(2 * np.pi * 0.9 * t)[:, None]
-    accel[:, :, 1] = 0.8 * np.cos(2 * np.pi * 0.7 * t)[:, None]
-    tau = np.zeros((n, 2, 2))
-    tau[:, :, 0] = 5.0 * np.sin(2 * np.pi * 0.7 * t)[:, None]
-    tau[:, :, 1] = 1.0 * np.sin(2 * np.pi * 1.1 * t)[:, None]
-    return q, accel, tau
 
 
 def timed(fn, n):
@@ -53,7 +38,7 @@ def timed(fn, n):
 def main():
     period = 1e-3
     n = 50_000
-    q, accel, tau = inputs(n, period)
+    q, accel, tau = smooth_inputs(n, period)
     bank = EstimatorBank(period)
     ident_bank = EstimatorBank(period, EstimationSettings.from_dict(
         {"identification": {"enabled": True}}))

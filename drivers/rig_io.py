@@ -10,9 +10,10 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
-from drivers.accel import AccelChannel
-from drivers.encoder import EncoderChannel
+from drivers.accel import ACC_FIELDS, AccelChannel, accel_convert
+from drivers.encoder import ENC_FIELDS, EncoderChannel, encoder_update
 from drivers.errors import DriveAlarmError, DriverError
 from drivers.rig import ARMS, N_DAC, RigDescription
 from drivers.transport import BoardFrame, BoardTransport, DriveChain
@@ -24,6 +25,11 @@ DAC_HALF_CODES = 1 << 11  # 12-bit signed
 DAC_FULL_SCALE_V = 10.0
 STATUS_ALARM_BIT0 = 0  # bits 0..3: drive alarm outputs in joint order L1, L2, R1, R2
 STATUS_ENABLE_BIT0 = 8  # bits 8, 9: Left / Right enable inputs (1 = enabled)
+
+# Columns of RigIO's joint table (rows in joint order L1, L2, R1, R2) and the wiring columns
+# that follow each accelerometer channel's row (drivers.accel) in its accelerometer table.
+JNT_LIMIT, JNT_DIRECTION, JNT_TORQUE_AT_10V, JNT_DAC, JNT_COUNTER, JNT_CIA402 = range(6)
+ACC_ARM, ACC_AXIS, ACC_ADC = ACC_FIELDS, ACC_FIELDS + 1, ACC_FIELDS + 2
 
 
 @dataclass
@@ -38,10 +44,56 @@ class Measurement:
     lost_frames: int = 0  # frames missing from the sequence so far
 
 
+@njit(cache=True, error_model="numpy", inline="always")
 def torque_to_dac_code(tau: float, torque_at_10v: float) -> int:
     """12-bit signed DAC code commanding `tau` N m on a driver scaled +10 V = torque_at_10v."""
     code = round(tau / torque_at_10v * DAC_HALF_CODES)
     return min(max(code, -DAC_HALF_CODES), DAC_HALF_CODES - 1)
+
+
+@njit(cache=True, error_model="numpy")
+def command_kernel(tau, joints, codes, drive_tau):
+    """Torques (N m, [arm, joint]) clamped to each joint's limit and turned into what its
+    drive takes: a DAC code (NSK, into codes at its channel) or a torque (CiA-402, into
+    drive_tau at the joint's index), both in the drive's direction. Returns 1 when a command
+    was clamped, 0 when not, -1 (nothing written) when a torque is NaN."""
+    for k in range(4):
+        if np.isnan(tau[k // 2, k % 2]):
+            return -1
+    clamped = 0
+    for k in range(4):
+        w = joints[k]
+        limit = w[JNT_LIMIT]
+        t = tau[k // 2, k % 2]
+        if abs(t) > limit:
+            clamped = 1
+        t = min(max(t, -limit), limit) * w[JNT_DIRECTION]
+        if w[JNT_CIA402] != 0.0:
+            drive_tau[k] = t
+        else:
+            codes[int(w[JNT_DAC])] = torque_to_dac_code(t, w[JNT_TORQUE_AT_10V])
+    return clamped
+
+
+@njit(cache=True, error_model="numpy")
+def convert_kernel(counters, adc, status, drive_counts, joints, encoders, accels, q, accel,
+                   drive_alarm, enabled):
+    """One frame into the measurement: each joint's counter (NSK; drive_counts[k] for a
+    CiA-402 joint) unwrapped to rad, the drive alarm and enable bits of the status word (a
+    CiA-402 joint's alarm is left to the caller), each ADC code to m/s^2."""
+    for k in range(4):
+        if joints[k, JNT_CIA402] != 0.0:
+            raw = drive_counts[k]
+        else:
+            raw = np.int64(counters[int(joints[k, JNT_COUNTER])])
+            drive_alarm[k // 2, k % 2] = (status >> (STATUS_ALARM_BIT0 + k)) & 1
+        q[k // 2, k % 2] = encoder_update(encoders[k], raw)
+    for c in range(accels.shape[0]):
+        row = accels[c]
+        code = np.int64(adc[int(row[ACC_ADC])])
+        accel[int(row[ACC_ARM]), int(row[ACC_AXIS])] = accel_convert(row, code)
+    for arm in range(2):
+        enabled[arm] = (status >> (STATUS_ENABLE_BIT0 + arm)) & 1
 
 
 class RigIO:
@@ -61,14 +113,24 @@ class RigIO:
                 raise DriverError(f"{j.arm} joint {j.joint} is on a {j.drive} drive but no "
                                   f"{'CiA-402 network' if j.drive == 'cia402' else 'drive chain'}"
                                   f" was given")
-        self._encoders = [EncoderChannel(j.counts_per_rev, j.direction, j.zero_offset_rad)
-                          for j in self._joints]
-        self._accels = {(ARMS.index(a.arm), "xy".index(a.axis)): (a.adc_channel,
-                                                                  AccelChannel(a.volts_at_zero(),
-                                                                               a.sensitivity()))
-                        for a in rig.accels}
-        self._limit = np.array([j.torque_limit_nm for j in self._joints]).reshape(2, 2)
+        # Every channel's constants and state in one table each, converted in one compiled
+        # call per tick; the channel objects are views of their rows.
+        self._joint_table = np.array([[j.torque_limit_nm, j.direction, j.torque_at_10v_nm,
+                                       j.dac_channel, j.counter_channel, j.drive == "cia402"]
+                                      for j in self._joints], dtype=np.float64)
+        self._encoder_table = np.zeros((len(self._joints), ENC_FIELDS))
+        self._encoders = [EncoderChannel(j.counts_per_rev, j.direction, j.zero_offset_rad, row)
+                          for j, row in zip(self._joints, self._encoder_table, strict=True)]
+        self._accel_table = np.zeros((len(rig.accels), ACC_FIELDS + 3))
+        self._accels = {}
+        for a, row in zip(rig.accels, self._accel_table, strict=True):
+            key = (ARMS.index(a.arm), "xy".index(a.axis))
+            row[[ACC_ARM, ACC_AXIS, ACC_ADC]] = (*key, a.adc_channel)
+            self._accels[key] = (a.adc_channel, AccelChannel(a.volts_at_zero(),
+                                                             a.sensitivity(), row))
         self._codes = np.zeros(N_DAC, dtype=np.int64)
+        self._drive_tau = np.zeros(len(self._joints))  # N m commanded to CiA-402 drives
+        self._drive_counts = np.zeros(len(self._joints), dtype=np.int64)
         self.measurement = Measurement()
         self.frame: BoardFrame | None = None
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
@@ -149,17 +211,16 @@ class RigIO:
         """Command joint torques (N m, [arm, joint]) for the next period, clamped to the
         description's limits; the board's answer becomes the next measurement."""
         tau = np.asarray(tau, dtype=np.float64)
-        if np.any(np.abs(tau) > self._limit):
-            self.clamped += 1
-        for k, j in enumerate(self._joints):
-            limit = self._limit[k // 2, k % 2]
-            t = min(max(tau[k // 2, k % 2], -limit), limit)
-            if j.drive == "cia402":
-                self.cia402.set_torque(j.axis, t * j.direction)
-            else:
-                self._codes[j.dac_channel] = torque_to_dac_code(t * j.direction,
-                                                                j.torque_at_10v_nm)
+        if tau.shape != (2, 2):
+            raise ValueError(f"tau must be [arm, joint] of shape (2, 2), got {tau.shape}")
+        clamped = command_kernel(tau, self._joint_table, self._codes, self._drive_tau)
+        if clamped < 0:
+            raise ValueError(f"torque command is not a number: {tau.tolist()}")
+        self.clamped += clamped
         if self.cia402 is not None:
+            for k, j in enumerate(self._joints):
+                if j.drive == "cia402":
+                    self.cia402.set_torque(j.axis, float(self._drive_tau[k]))
             # SYNC first: in lockstep the board exchange steps the plant, and the drives
             # must have applied their new targets by then.
             self._feedback = self.cia402.sync()
@@ -177,16 +238,17 @@ class RigIO:
 
     def _convert(self):
         m, f = self.measurement, self.frame
-        for k, (enc, j) in enumerate(zip(self._encoders, self._joints, strict=True)):
-            m.q[k // 2, k % 2] = enc.update(self._raw_position(j))
-            if j.drive == "cia402":
-                m.drive_alarm[k // 2, k % 2] = self._feedback[j.axis].alarm
-            else:
-                m.drive_alarm[k // 2, k % 2] = bool(f.status >> (STATUS_ALARM_BIT0 + k) & 1)
-        for (arm, axis), (ch, chan) in self._accels.items():
-            m.accel[arm, axis] = chan.convert(int(f.adc[ch]))
-        for arm in range(2):
-            m.enabled[arm] = bool(f.status >> (STATUS_ENABLE_BIT0 + arm) & 1)
+        if self.cia402 is not None:
+            for k, j in enumerate(self._joints):
+                if j.drive == "cia402":
+                    self._drive_counts[k] = self._feedback[j.axis].position_counts
+        convert_kernel(f.counters, f.adc, f.status, self._drive_counts, self._joint_table,
+                       self._encoder_table, self._accel_table, m.q, m.accel, m.drive_alarm,
+                       m.enabled)
+        if self.cia402 is not None:
+            for k, j in enumerate(self._joints):
+                if j.drive == "cia402":
+                    m.drive_alarm[k // 2, k % 2] = self._feedback[j.axis].alarm
 
     def close(self):
         self.board.close()

@@ -10,26 +10,31 @@ from a DAC. Both are what the host's drivers reach through a transport: a direct
 (lockstep), an in-process byte stream, or a wire (firmware_sim.server).
 """
 
+import math
 import weakref
 from dataclasses import dataclass, field
 
 import can
 import canopen
 import numpy as np
+from numba import njit
 
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.drive import ALARM_INJECTED, DriveModel
+from firmware_sim.dynamics import P_L1
 from firmware_sim.faults import Fault, FaultPlan
 from firmware_sim.nsk_chain import NskChain
-from firmware_sim.plant import DualArmPlant, PlantConfig
+from firmware_sim.plant import DualArmPlant, PlantConfig, advance_kernel
 from firmware_sim.sensors import (
     ACCEL_TYPES,
     GRAVITY,
     AntiAliasFilter,
-    accelerometer_volts,
+    accelerometer_output,
     adc_code,
     counter_value,
     dac_volts,
+    link2_acceleration,
+    sos_sample,
 )
 
 N_DAC = 8
@@ -40,6 +45,14 @@ N_ADC = 8
 # 8 and 9 the Left / Right enable inputs (1 = enabled, e-stop released).
 STATUS_ALARM_BIT0 = 0
 STATUS_ENABLE_BIT0 = 8
+
+# Columns of the stand-in's accelerometer table (one row per channel): where the sensor sits,
+# what it is (Table D-2 constants, its offset and noise) and the ADC channel it is wired to.
+(ACC_ARM, ACC_RADIUS, ACC_ALONG_Y, ACC_ZERO_V, ACC_SENS, ACC_BIAS_G, ACC_V_MIN, ACC_V_MAX,
+ ACC_NOISE_G, ACC_ADC) = range(10)
+# Columns of its counter table (one row per joint wired to a board counter).
+CTR_ARM, CTR_JOINT, CTR_CHANNEL, CTR_COUNTS_PER_REV, CTR_DIRECTION, CTR_ORIGIN = range(6)
+NOISE_BLOCK_STEPS = 4096  # integration steps of accelerometer noise drawn per numpy call
 
 
 @dataclass(frozen=True)
@@ -121,6 +134,65 @@ class BoardSample:
     adc: np.ndarray  # int16 codes, N_ADC
     status: int
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _latch(q, volts, accel, counters_table, counters, adc):
+    """The registers at the end of a tick: each counter from its joint's angle, each ADC
+    code from its accelerometer's filtered voltage (channels not wired read 0)."""
+    for r in range(counters_table.shape[0]):
+        w = counters_table[r]
+        counters[w[CTR_CHANNEL]] = counter_value(q[w[CTR_ARM], w[CTR_JOINT]],
+                                                 w[CTR_COUNTS_PER_REV], w[CTR_DIRECTION],
+                                                 w[CTR_ORIGIN])
+    for c in range(accel.shape[0]):
+        adc[int(accel[c, ACC_ADC])] = adc_code(volts[c])
+
+
+@njit(cache=True, error_model="numpy")
+def latch_registers(q, volts, accel, counters_table, counters, adc):
+    """`_latch` on its own (at power-up, before the first tick)."""
+    _latch(q, volts, accel, counters_table, counters, adc)
+
+
+@njit(cache=True, error_model="numpy")
+def tick_kernel(plant, tau_cmd, h, n_sub, hist, accel, noise, noise_row, vibration, sos, zi,
+                volts, antialias, counters_table, counters, adc):
+    """One period of the rig behind the I/O board, in one compiled call: the plant with the
+    drives' torques held (plant = DualArmPlant.record, advance_kernel), the accelerometer
+    chain at the plant rate (sensor, anti-aliasing filter), and the registers latched at
+    the end (counters, ADC codes).
+
+    accel: the accelerometer table (ACC_* columns); noise[noise_row:noise_row + n_sub]: this
+    tick's standard normals per step and channel (zeros without noise); vibration:
+    (amplitude g, Hz, plant time at the end of the tick, tick duration); sos, zi: the
+    anti-aliasing filter's sections and per-channel state; volts (out): each channel's
+    filtered voltage after the tick. The filter runs on every integration step, so
+    vibration above half the control rate is attenuated before the ADC samples it, as on
+    the rig.
+    """
+    advance_kernel(plant, tau_cmd, h, n_sub, hist)
+    P, q = plant[0].P, plant[0].q
+    amplitude, hz, t_end, duration = vibration
+    for c in range(accel.shape[0]):
+        row = accel[c]
+        a = int(row[ACC_ARM])
+        along_y = row[ACC_ALONG_Y] != 0.0
+        v = volts[c]
+        state = zi[c]
+        for k in range(n_sub):
+            acc = link2_acceleration(P[a, P_L1], row[ACC_RADIUS], along_y, hist[0, k, a, 1],
+                                     hist[1, k, a, 0], hist[1, k, a, 1], hist[2, k, a, 0],
+                                     hist[2, k, a, 1])
+            extra = noise[noise_row + k, c] * row[ACC_NOISE_G]
+            if amplitude != 0.0:
+                t = t_end - duration + (k + 1) * (duration / n_sub)
+                extra += amplitude / GRAVITY * math.sin(2.0 * math.pi * hz * t)
+            v = accelerometer_output(acc, row[ACC_ZERO_V], row[ACC_SENS], row[ACC_BIAS_G],
+                                     extra, row[ACC_V_MIN], row[ACC_V_MAX])
+            if antialias:
+                v = sos_sample(sos, state, v)
+        volts[c] = v
+    _latch(q, volts, accel, counters_table, counters, adc)
+
 
 class StandIn:
     """The rig in software, stepped by `exchange` once per control period (lockstep)."""
@@ -164,21 +236,30 @@ class StandIn:
         self._volts = np.zeros(len(cfg.accels))
         self._seq = 0
         specs = [ACCEL_TYPES[a.sensor_type] for a in cfg.accels]
-        # Per-channel constants of accelerometer_volts, and the noise level (g rms).
-        self._acc = (np.array([a.arm for a in cfg.accels], dtype=np.int64),
-                     np.array([a.radius for a in cfg.accels]),
-                     np.array([a.axis == "y" for a in cfg.accels]),
-                     np.array([s.zero_v for s in specs]),
-                     np.array([s.sensitivity_v_per_g for s in specs]),
-                     np.array([a.bias_g for a in cfg.accels]),
-                     np.array([s.v_min for s in specs]),
-                     np.array([s.v_max for s in specs]),
-                     np.array([s.noise_g for s in specs]))
+        self._accel = np.array([[a.arm, a.radius, a.axis == "y", s.zero_v, s.sensitivity_v_per_g,
+                                 a.bias_g, s.v_min, s.v_max, s.noise_g, a.adc_channel]
+                                for a, s in zip(cfg.accels, specs, strict=True)],
+                               dtype=np.float64).reshape(-1, ACC_ADC + 1)
+        # Joints on NSK drives have a board counter; CiA-402 drives report their own angle.
+        self._counter_table = np.array([[w.arm, w.joint, w.counter_channel, w.counts_per_rev,
+                                         w.direction, w.origin_counts]
+                                        for w in cfg.joints if w.drive == "nsk"],
+                                       dtype=np.int64).reshape(-1, CTR_ORIGIN + 1)
+        self._counters = np.zeros(N_COUNTERS, dtype=np.uint32)
+        self._adc = np.zeros(N_ADC, dtype=np.int16)
+        self._tau_cmd = np.zeros((2, 2))
+        self._noise = np.zeros((0, len(cfg.accels)))
+        self._noise_at = 0
+        # Per joint: (arm, joint, direction, DAC channel, drive, on CiA-402), in joint order.
+        self._wired = [(w.arm, w.joint, w.direction, w.dac_channel, self.drives[(w.arm, w.joint)],
+                        w.drive == "cia402") for w in cfg.joints]
         for i, a in enumerate(cfg.accels):
             spec = ACCEL_TYPES[a.sensor_type]
             v0 = spec.zero_v + spec.sensitivity_v_per_g * a.bias_g
             self._volts[i] = v0
             self._filter.settle(i, v0)
+        latch_registers(self.plant.q, self._volts, self._accel, self._counter_table,
+                        self._counters, self._adc)
         self.last = self._sample()
 
     # -- the drive chain ------------------------------------------------------------------
@@ -230,26 +311,64 @@ class StandIn:
     def joint_torques(self) -> np.ndarray:
         """Torque (N m) on each joint: NSK drives from the DAC voltage on their analog
         input, CiA-402 drives from their own state; nothing while the arm's e-stop is open."""
-        tau = np.zeros((2, 2))
-        for w in self.config.joints:
-            if self.enabled(w.arm):
-                d = self.drives[(w.arm, w.joint)]
-                motor = (d.torque() if w.drive == "cia402"
-                         else d.torque(dac_volts(self._dac[w.dac_channel])))
-                tau[w.arm, w.joint] = w.direction * motor
+        return self._drive_torques(np.zeros((2, 2)))
+
+    def _drive_torques(self, tau: np.ndarray) -> np.ndarray:
+        """joint_torques into tau (in place)."""
+        dac = self._dac.tolist()
+        enabled = (self.enabled(0), self.enabled(1))
+        for arm, joint, direction, channel, d, cia402 in self._wired:
+            motor = 0.0
+            if enabled[arm]:
+                motor = d.torque() if cia402 else d.torque(dac_volts(dac[channel]))
+            tau[arm, joint] = direction * motor
         return tau
 
     def step(self, duration: float):
-        """Run plant and analog sensor chain for `duration` s with the present outputs."""
-        hq, hqd, hqdd = self.plant.advance(self.joint_torques(), duration)
-        t = self.plant.t
-        for w in self.config.joints:
-            self._supervise(w, duration)
+        """Run plant and analog sensor chain for `duration` s with the present outputs, and
+        latch the registers."""
+        plant, cfg = self.plant, self.config
+        n = plant.substeps(duration)
+        h = duration / n
+        vibration = (float(cfg.vibration_amplitude), float(cfg.vibration_hz), plant.t + n * h,
+                     float(duration))
+        noise, row = self._noise_steps(n)
+        tick_kernel(plant.record, self._drive_torques(self._tau_cmd), h, n, plant.history(n),
+                    self._accel, noise, row, vibration, self._filter.sos, self._filter.state,
+                    self._volts, cfg.antialias, self._counter_table, self._counters, self._adc)
+        plant.t += n * h
+        t = plant.t
+        q, qd = plant.q.tolist(), plant.qd.tolist()
+        for arm, joint, direction, _, d, cia402 in self._wired:
+            if cia402:
+                d.supervise(t, q[arm][joint], qd[arm][joint], duration)
+            else:
+                d.supervise(direction * qd[arm][joint], direction * q[arm][joint], duration)
         if self.faults.faults:
-            for w in self.config.joints:
+            for w in cfg.joints:
                 if w.drive == "nsk" and self.faults.fire_once("drive-alarm", t, w.name):
                     self.drives[(w.arm, w.joint)].raise_alarm(ALARM_INJECTED)
-        self._run_accelerometers(hq, hqd, hqdd, duration)
+
+    def _noise_steps(self, n: int) -> tuple[np.ndarray, int]:
+        """(block, row): block[row:row + n] are the next n steps (x channels) of the
+        accelerometers' seeded noise stream, in standard deviations; zeros without noise.
+        Drawn NOISE_BLOCK_STEPS at a time (one numpy call per block, not per tick): the
+        stream, and so every run, is the same."""
+        channels = len(self.config.accels)
+        if not self.config.noise:
+            if self._noise.shape[0] < n:
+                self._noise = np.zeros((n, channels))
+            return self._noise, 0
+        at, block = self._noise_at, self._noise
+        if at + n > block.shape[0]:
+            rest = block[at:].copy()
+            if block.shape[0] < n:
+                block = self._noise = np.empty((max(n, NOISE_BLOCK_STEPS), channels))
+            block[:len(rest)] = rest
+            self._rng.standard_normal(out=block[len(rest):])
+            at = 0
+        self._noise_at = at + n
+        return block, at
 
     def _supervise(self, w: JointWiring, duration: float):
         """Show a joint's drive its state after a step of `duration` s."""
@@ -260,37 +379,13 @@ class StandIn:
         else:
             d.supervise(w.direction * qd, w.direction * q, duration)
 
-    def _run_accelerometers(self, hq, hqd, hqdd, duration):
-        cfg = self.config
-        n = hq.shape[0]
-        if cfg.noise:
-            extra = self._rng.standard_normal((n, len(cfg.accels))) * self._acc[8]
-        else:
-            extra = np.zeros((n, len(cfg.accels)))
-        if cfg.vibration_amplitude:
-            t = self.plant.t - duration + np.arange(1, n + 1) * (duration / n)
-            extra += (cfg.vibration_amplitude / GRAVITY
-                      * np.sin(2 * np.pi * cfg.vibration_hz * t))[:, None]
-        volts = np.empty((n, len(cfg.accels)))
-        accelerometer_volts(self.plant._P, *self._acc[:8], extra, hq, hqd, hqdd, volts)
-        for i in range(len(cfg.accels)):
-            self._volts[i] = self._filter.run(i, volts[:, i]) if cfg.antialias else volts[-1, i]
-
     def _sample(self) -> BoardSample:
-        counters = np.zeros(N_COUNTERS, dtype=np.uint32)
-        for w in self.config.joints:
-            if w.drive == "nsk":
-                counters[w.counter_channel] = counter_value(self.plant.q[w.arm, w.joint],
-                                                            w.counts_per_rev, w.direction,
-                                                            w.origin_counts)
-        adc = np.zeros(N_ADC, dtype=np.int16)
-        for i, a in enumerate(self.config.accels):
-            adc[a.adc_channel] = adc_code(self._volts[i])
+        counters, adc = self._counters.copy(), self._adc.copy()
         if self.faults.faults:
             self._sensor_faults(counters, adc)
         status = 0
-        for k, w in enumerate(self.config.joints):
-            if self.drives[(w.arm, w.joint)].alarm_output:
+        for k, (_, _, _, _, d, _) in enumerate(self._wired):
+            if d.alarm_output:
                 status |= 1 << (STATUS_ALARM_BIT0 + k)
         for arm in range(2):
             if self.enabled(arm):

@@ -17,6 +17,11 @@ the plane, so there is no potential energy. Lagrange's equations give tau = M(q)
 
 Thesis eq. A-21/A-24 prints the m2 l1^2 term of M11 as "l1^2 m1": a misprint (a point mass
 at the elbow must carry link 2's mass); the tests check M against finite differences of T.
+
+The compiled functions are inlined into their callers (`inline="always"`): the plant calls
+them a hundred times per control tick, and a numba call that passes arrays costs more than
+the few multiplications inside. The `*_at` forms take the elbow's cosine and sine, so an
+integrator that needs both M and V at one pose evaluates the trigonometry once.
 """
 
 import math
@@ -28,7 +33,7 @@ from numba import njit
 P_L1, P_L2, P_M1, P_M2, P_A1, P_A2, P_I1, P_I2, P_JR1, P_JR2 = range(10)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def inertia_constants(p):
     """(alpha, beta, gamma) of the module docstring, kg m^2."""
     alpha = p[P_I1] + p[P_JR1] + p[P_M1] * p[P_A1] ** 2 + p[P_M2] * p[P_L1] ** 2
@@ -37,23 +42,32 @@ def inertia_constants(p):
     return alpha, beta, gamma
 
 
-@njit(cache=True, error_model="numpy")
-def mass_matrix(p, q2):
-    """M(q) entries (m11, m12, m22) in kg m^2; depends on the elbow angle q2 only."""
-    alpha, beta, gamma = inertia_constants(p)
-    c2 = math.cos(q2)
+@njit(cache=True, error_model="numpy", inline="always")
+def mass_matrix_at(alpha, beta, gamma, c2):
+    """M(q) entries (m11, m12, m22) in kg m^2 from the inertia constants and cos q2."""
     return alpha + beta + 2.0 * gamma * c2, beta + gamma * c2, beta
 
 
-@njit(cache=True, error_model="numpy")
-def coriolis_centrifugal(p, q2, q1d, q2d):
-    """V(q, qd) = (v1, v2) in N m."""
-    gamma = p[P_M2] * p[P_L1] * p[P_A2]
-    s2 = math.sin(q2)
+@njit(cache=True, error_model="numpy", inline="always")
+def mass_matrix(p, q2):
+    """M(q) entries (m11, m12, m22) in kg m^2; depends on the elbow angle q2 only."""
+    alpha, beta, gamma = inertia_constants(p)
+    return mass_matrix_at(alpha, beta, gamma, math.cos(q2))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def coriolis_centrifugal_at(gamma, s2, q1d, q2d):
+    """V(q, qd) = (v1, v2) in N m from gamma and sin q2."""
     return -gamma * s2 * (2.0 * q1d * q2d + q2d * q2d), gamma * s2 * q1d * q1d
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
+def coriolis_centrifugal(p, q2, q1d, q2d):
+    """V(q, qd) = (v1, v2) in N m."""
+    return coriolis_centrifugal_at(p[P_M2] * p[P_L1] * p[P_A2], math.sin(q2), q1d, q2d)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def rigid_forward(p, q2, q1d, q2d, tau1, tau2):
     """qdd solving M qdd = tau - V (rad/s^2); tau is every torque acting on the joints."""
     m11, m12, m22 = mass_matrix(p, q2)
@@ -64,7 +78,7 @@ def rigid_forward(p, q2, q1d, q2d, tau1, tau2):
     return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def rigid_inverse(p, q2, q1d, q2d, q1dd, q2dd):
     """tau = M qdd + V (N m)."""
     m11, m12, m22 = mass_matrix(p, q2)
@@ -72,14 +86,14 @@ def rigid_inverse(p, q2, q1d, q2d, q1dd, q2dd):
     return m11 * q1dd + m12 * q2dd + v1, m12 * q1dd + m22 * q2dd + v2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def kinetic_energy(p, q2, q1d, q2d):
     """T = 1/2 qd^T M qd (J)."""
     m11, m12, m22 = mass_matrix(p, q2)
     return 0.5 * (m11 * q1d * q1d + 2.0 * m12 * q1d * q2d + m22 * q2d * q2d)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def point_on_link2(p, base_x, base_y, base_angle, q1, q2, r):
     """Base-frame position (x, y) of the point at distance r along link 2 from the elbow."""
     phi1 = base_angle + q1
@@ -88,7 +102,7 @@ def point_on_link2(p, base_x, base_y, base_angle, q1, q2, r):
             base_y + p[P_L1] * math.sin(phi1) + r * math.sin(phi2))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def point_jacobian(p, base_angle, q1, q2, r):
     """Jacobian (j11, j12, j21, j22) of point_on_link2 with respect to (q1, q2)."""
     phi1 = base_angle + q1

@@ -2,6 +2,8 @@
 accelerometers with their anti-aliasing filter, the 16-bit ADC and the 12-bit DAC.
 
 Everything here is in counts, codes and volts at its outputs: the stand-in is hardware.
+The compiled pieces are written per sample and inlined into the I/O board's tick
+(firmware_sim.board), which runs the whole chain for every channel in one call.
 """
 
 import math
@@ -22,12 +24,14 @@ DAC_BITS = 12
 DAC_FULL_SCALE_V = 10.0  # DS2101: +-10 V output range
 
 
+@njit(cache=True, error_model="numpy", inline="always")
 def counter_value(q: float, counts_per_rev: int, direction: int, origin: int) -> int:
     """24-bit x4 counter register (wrapping) for a joint at q rad; origin = counts at q = 0."""
     counts = origin + direction * math.floor(q * counts_per_rev / (2.0 * math.pi) + 0.5)
     return counts % COUNTER_MODULO
 
 
+@njit(cache=True, error_model="numpy", inline="always")
 def adc_code(volts: float) -> int:
     """Signed 16-bit ADC code of a voltage, clipped to the converter's range."""
     half = 1 << (ADC_BITS - 1)
@@ -99,44 +103,47 @@ class AntiAliasFilter:
         return sosfilt_last(self.sos, self.state[channel], x)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def sos_sample(sos, zi, v):
+    """One sample through second-order sections (direct form II transposed); zi, the
+    channel's (sections x 2) state, is updated in place."""
+    for s in range(sos.shape[0]):
+        y = sos[s, 0] * v + zi[s, 0]
+        zi[s, 0] = sos[s, 1] * v - sos[s, 4] * y + zi[s, 1]
+        zi[s, 1] = sos[s, 2] * v - sos[s, 5] * y
+        v = y
+    return v
+
+
 @njit(cache=True, error_model="numpy")
 def sosfilt_last(sos, zi, x):
-    """Second-order sections, direct form II transposed, state zi updated in place."""
+    """Filter the block x with state zi (updated in place); returns the last output."""
     y = 0.0
     for n in range(x.shape[0]):
-        v = x[n]
-        for s in range(sos.shape[0]):
-            y = sos[s, 0] * v + zi[s, 0]
-            zi[s, 0] = sos[s, 1] * v - sos[s, 4] * y + zi[s, 1]
-            zi[s, 1] = sos[s, 2] * v - sos[s, 5] * y
-            v = y
+        y = sos_sample(sos, zi, x[n])
     return y
 
 
-@njit(cache=True, error_model="numpy")
-def accelerometer_volts(P, arm, radius, along_y, zero_v, sens, bias_g, v_min, v_max, extra_g,
-                        hq, hqd, hqdd, out):
-    """Output volts of every accelerometer channel at every integration step.
+@njit(cache=True, error_model="numpy", inline="always")
+def link2_acceleration(l1, radius, along_y, q2, q1d, q2d, q1dd, q2dd):
+    """Acceleration (m/s^2) of the point on link 2 at `radius` from the elbow, along link 2's
+    x axis (along the link, away from the elbow) or, along_y, its y axis (90 deg
+    counter-clockwise).
 
-    Channel c sits on link 2 of arm[c] at radius[c] from the elbow and measures along link 2's
-    x axis (along the link, away from the elbow) or its y axis (90 deg counter-clockwise).
     With phi1 = q1, phi2 = q1 + q2, the point's acceleration is
     l1 (phi1dd e_perp(phi1) - phi1d^2 e(phi1)) + r (phi2dd e_perp(phi2) - phi2d^2 e(phi2)),
-    written here in the frame rotated by phi2. extra_g (steps x channels) adds noise and
-    vibration, in g.
+    written here in the frame rotated by phi2.
     """
-    for k in range(hq.shape[0]):
-        for c in range(arm.shape[0]):
-            a = arm[c]
-            l1 = P[a, 0]
-            q2 = hq[k, a, 1]
-            q1d = hqd[k, a, 0]
-            w2 = q1d + hqd[k, a, 1]
-            q1dd = hqdd[k, a, 0]
-            s2, c2 = math.sin(q2), math.cos(q2)
-            if along_y[c]:
-                acc = l1 * (q1dd * c2 + q1d * q1d * s2) + radius[c] * (q1dd + hqdd[k, a, 1])
-            else:
-                acc = l1 * (q1dd * s2 - q1d * q1d * c2) - radius[c] * w2 * w2
-            v = zero_v[c] + sens[c] * (acc / GRAVITY + bias_g[c] + extra_g[k, c])
-            out[k, c] = min(max(v, v_min[c]), v_max[c])
+    s2, c2 = math.sin(q2), math.cos(q2)
+    if along_y:
+        return l1 * (q1dd * c2 + q1d * q1d * s2) + radius * (q1dd + q2dd)
+    w2 = q1d + q2d
+    return l1 * (q1dd * s2 - q1d * q1d * c2) - radius * w2 * w2
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def accelerometer_output(acc, zero_v, sens, bias_g, extra_g, v_min, v_max):
+    """Output volts of an accelerometer (Table D-2: zero_v + sensitivity x a / g) with its
+    offset and extra_g (noise, vibration) in g, clipped at its output range."""
+    v = zero_v + sens * (acc / GRAVITY + bias_g + extra_g)
+    return min(max(v, v_min), v_max)

@@ -8,9 +8,21 @@ resolver counts at 1 ms is noisy by about 10 rad/s^2 per count. For motion under
 held over each period the second difference is the mean acceleration of the last two
 periods, so its `lag` for the observer is 1.5 ticks (hil.control.observer).
 
-This is the estimate stage of the loop until the EKFs (5.5) arrive: an estimator is any
-object with `update(q) -> None` that fills `qd` and `qdd` ([arm, joint] arrays) and has a
-`lag` in ticks; `ACCELERATION_SOURCES` maps setup names to factories.
+The estimate stage of the loop: an estimator is any object with
+`update(q, accel, tau_applied) -> None` (resolver angles [arm, joint] rad, accelerometer
+readings [arm, (x, y)] m/s^2, the torque applied over the period that just ended [arm, joint]
+N m) that fills `qd` and `qdd` ([arm, joint] arrays) and has a `lag` in ticks (how many ticks
+older than this tick's commanded acceleration its `qdd` is, for the observer);
+`ACCELERATION_SOURCES` maps setup names to factories `(period_s, filter_hz, settings, models,
+radius, base_angle)`.
+
+Besides the second difference, the sources of 5.5 run the whole estimator bank
+(`hil.estimation.EstimatorBank`: second difference, accelerometers, EKF-K, EKF-D in the same
+tick, as the thesis's comparison program did, 5.5.3.1); one of them feeds the observer, the
+others are only logged (`est.*` signals, `values` / `names`). `ekf-d-prediction` feeds EKF-D's
+one-step prediction x(n+1|n) (5.5.3.4): the acceleration one tick ahead with the last applied
+torque held, paired like the estimate with the command behind that torque (lag 1), so the
+observer sees its perturbation one tick ahead. See docs/estimation.md.
 """
 
 import numpy as np
@@ -57,11 +69,58 @@ class SecondDifference:
         self.qd = np.zeros((2, 2))
         self.qdd = np.zeros((2, 2))
 
-    def update(self, q):
-        """Feed the measured angles of this tick (rad)."""
+    def update(self, q, accel=None, tau_applied=None):
+        """Feed the measured angles of this tick (rad); the other readings are not used."""
         second_difference_kernel(q, self._q1, self._q2, self._seen, self.period_s, self.filt,
                                  self.filt_state, self.qd, self.qdd)
         self._seen = min(self._seen + 1, 2)
 
 
-ACCELERATION_SOURCES = {"second-difference": SecondDifference}
+def second_difference(period_s, filter_hz=None, settings=None, models=None, radius=None,
+                      base_angle=(0.0, 0.0)) -> SecondDifference:
+    """The plain second difference (no bank): `[acceleration] filter_hz` is its filter."""
+    return SecondDifference(period_s, filter_hz)
+
+
+class BankSource:
+    """The estimator bank as the loop's estimate stage: `qdd` is the feed (`bank.qdd`, or
+    `bank.qdd_pred` with `prediction`), `qd` the backward difference of the resolvers (as
+    for the second difference, 5.3.3.2), every estimate a signal in `values` (`names`)."""
+
+    def __init__(self, period_s, settings, models=None, radius=((0.15, 0.15), (0.15, 0.15)),
+                 base_angle=(0.0, 0.0), prediction=False):
+        from hil.estimation import EstimatorBank
+
+        self.bank = EstimatorBank(period_s, settings, models, radius, base_angle)
+        self.names, self.values = self.bank.names, self.bank.values
+        self.lag = 1.0
+        self.qdd = self.bank.qdd_pred if prediction else self.bank.qdd
+        self._vel = SecondDifference(period_s)
+        self.qd = self._vel.qd
+
+    def update(self, q, accel, tau_applied):
+        """One tick of every estimator (units as in the module docstring)."""
+        self._vel.update(q)
+        self.bank.step(q, accel, tau_applied)
+
+
+def _bank(feed, prediction=False):
+    def factory(period_s, filter_hz=None, settings=None, models=None,
+                radius=((0.15, 0.15), (0.15, 0.15)), base_angle=(0.0, 0.0)) -> BankSource:
+        from hil.estimation import EstimationSettings
+
+        s = settings or EstimationSettings()
+        if s.feed != feed:
+            raise ValueError(f"estimation.feed: {s.feed!r} does not match the source "
+                             f"(feeds {feed!r})")
+        return BankSource(period_s, s, models, radius, base_angle, prediction)
+    return factory
+
+
+ACCELERATION_SOURCES = {"second-difference": second_difference,
+                        "accelerometer": _bank("accelerometer"),
+                        "ekf-k": _bank("ekf_k"),
+                        "ekf-d": _bank("ekf_d"),
+                        "ekf-d-prediction": _bank("ekf_d", prediction=True)}
+BANK_FEEDS = {"accelerometer": "accelerometer", "ekf-k": "ekf_k", "ekf-d": "ekf_d",
+              "ekf-d-prediction": "ekf_d"}

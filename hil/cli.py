@@ -9,6 +9,7 @@ COMMANDS = {
     "sim": ("hil.sim", "run the stand-in of the rig as its own process (ptys, CAN server)"),
     "run": ("hil.runner", "run an experiment setup headless and print its summary"),
     "vars": ("hil.loop.vars", "the symbol table of a setup (TRACE30's .MAP)"),
+    "bench": ("hil.bench", "benchmarks of the loop against the machine's floor (cyclictest)"),
 }
 
 

@@ -64,6 +64,9 @@ def fault_of(state: str, reason: str, trace, period_s: float) -> dict | None:
     if code > 0:
         name = FAULT_REASONS[code - 1]
         return {"reason": name, "detail": reason.removeprefix(f"{name}: "), "t_s": t_s}
+    head = reason.split(":", 1)[0]
+    if head in FAULT_REASONS:  # the loop's own checks name their hil.safety reason first
+        return {"reason": head, "detail": reason.removeprefix(f"{head}: "), "t_s": t_s}
     for prefix, name in LOOP_FAULTS:
         if prefix in reason:
             return {"reason": name, "detail": reason, "t_s": t_s}

@@ -31,6 +31,7 @@ import numpy as np
 
 from drivers.rig import RigDescription
 from hil.dual_arm import start_rig
+from hil.flight_record import flight_path
 from hil.loop.core import Loop, LoopConfig
 from hil.loop.process import LoopProcess
 from hil.loop.recorder import RecorderProcess, Trace, load_trace
@@ -200,7 +201,8 @@ def headless_run(setup: Setup, out_dir: Path, duration_s: float | None = None,
             ring = LoopConfig.ring_capacity if paced else max(
                 LoopConfig.ring_capacity, min(n + 64, MAX_LOCKSTEP_RING))
         config = LoopConfig(period_s=period, paced=paced or free, ring_capacity=ring,
-                            wait_for_start_s=120.0)
+                            wait_for_start_s=120.0,
+                            flight_record_path=flight_path(str(trace_path)))
         loop = LoopProcess(factory, kwargs, config, result_path=str(result_path),
                            meta=dict(_meta(setup, mode, duration_s), paced=paced or free))
         rec = rec_summary = None

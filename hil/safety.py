@@ -8,6 +8,7 @@ fault); everything else is a fault with a reason from `FAULT_REASONS`.
 
 import math
 import os
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +27,11 @@ FAULT_REASONS = (
     "estop",  # an arm's enable input opened
     "deadline",  # ticks late for longer than allowed
     "parent_lost",  # the process that started the loop is gone
+    "can_heartbeat",  # a CiA-402 drive's heartbeat missing for three of its periods
+    "sensor_saturated",  # an accelerometer's ADC channel at a rail of its range
+    "sensor_invalid",  # a joint angle that is not finite
 )
+ADC_RAILS = (-32768, 32767)  # the 16-bit ADC's codes at negative / positive full scale
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,7 @@ class SafetyLimits:
     # This VM loses the CPU for up to ~25 ms: 100 ms does not trip in tests. A real rig at
     # 1 kHz should use 20 ms (libfranka stops after 20 lost 1 ms cycles).
     max_late_ms: float = 100.0
+    max_lost_frames_in_row: int = 20  # frames missing from the bridge's sequence in a row
     link: LinkGeometry = field(default_factory=LinkGeometry)
 
 
@@ -68,8 +74,7 @@ class SafetyMonitor:
         self._clear = np.zeros(len(self._obstacles))
         self._seg = np.zeros((4, 4))
         self._parent = parent_pid
-        self._last_seq = None
-        self._stale_ticks = 0
+        self.rig = RigChecks(limits)
         self._late_since = None
         self.clamped = 0  # ticks where the command was clamped
         self.arm_clearance_m = math.inf
@@ -92,20 +97,7 @@ class SafetyMonitor:
         return fault
 
     def _check_inputs(self, m):
-        if not m.enabled.all():
-            arm = "left" if not m.enabled[0] else "right"
-            return "estop", f"{arm} enable input open"
-        if m.drive_alarm.any():
-            a, j = np.argwhere(m.drive_alarm)[0]
-            return "drive_alarm", f"{('left', 'right')[a]} joint {j + 1} alarm output set"
-        if self._last_seq is not None and m.seq == self._last_seq:
-            self._stale_ticks += 1
-        else:
-            self._stale_ticks = 0
-        self._last_seq = m.seq
-        if self._stale_ticks >= self.limits.max_lost_frames:
-            return "sensor_stale", f"no fresh frame for {self._stale_ticks} ticks"
-        return None
+        return self.rig.check(m)
 
     def _check_motion(self, q, qd, ee):
         over = np.abs(qd) > self._qd_max
@@ -147,3 +139,113 @@ class SafetyMonitor:
         if self._parent is not None and os.getppid() != self._parent:
             return "parent_lost", f"parent process {self._parent} is gone"
         return None
+
+
+class RigChecks:
+    """The checks that need only the rig's measurement and the drivers' public state: e-stop,
+    drive alarm (CiA-402: fault or quick stop in the statusword, i.e. an EMCY), stale or lost
+    bridge frames, CAN heartbeat, ADC saturation, a non-finite angle. The loop runs them for
+    every controller before `step`; SafetyMonitor runs the same code, so the reasons agree.
+
+    io: the rig I/O (drivers.rig_io.RigIO); its `frame.adc` and `cia402.last_heartbeat` are
+    read when present.
+    """
+
+    def __init__(self, limits: SafetyLimits | None = None, io=None):
+        self.limits = limits or SafetyLimits()
+        self._io = io
+        self._last_seq = None
+        self._stale_ticks = 0
+        self._last_lost = None
+        self._lost_in_row = 0
+        # A repeated sequence number means a stale frame only from an I/O that exchanges
+        # frames with a board (or when the caller judges the measurement alone: io=None).
+        self._check_seq = io is None or hasattr(io, "board")
+        rig = getattr(io, "rig", None)
+        self._adc = sorted({a.adc_channel for a in getattr(rig, "accels", ())})
+        can = getattr(io, "cia402", None)
+        self._can = can if hasattr(can, "last_heartbeat") else None
+
+    def check(self, m) -> tuple[str, str] | None:
+        """(reason, detail) of the first failed check on measurement m, or None."""
+        en = getattr(m, "enabled", None)
+        if en is not None and not en.all():
+            arm = "left" if not en[0] else "right"
+            return "estop", f"{arm} enable input open"
+        alarm = getattr(m, "drive_alarm", None)
+        if alarm is not None and alarm.any():
+            a, j = np.argwhere(alarm)[0]
+            return "drive_alarm", f"{('left', 'right')[a]} joint {j + 1} alarm output set"
+        fault = self._check_frames(m) or self._check_can() or self._check_adc()
+        if fault is not None:
+            return fault
+        q = getattr(m, "q", None)
+        if q is not None and not np.isfinite(q).all():
+            return "sensor_invalid", "joint angle is not finite"
+        return None
+
+    def _check_frames(self, m):
+        seq = getattr(m, "seq", None) if self._check_seq else None
+        if seq is not None and seq == self._last_seq:
+            self._stale_ticks += 1
+        else:
+            self._stale_ticks = 0
+        self._last_seq = seq
+        if self._stale_ticks >= self.limits.max_lost_frames:
+            return "sensor_stale", f"no fresh frame for {self._stale_ticks} ticks"
+        lost = getattr(m, "lost_frames", None)
+        if lost is not None:
+            if self._last_lost is not None and lost > self._last_lost:
+                self._lost_in_row += lost - self._last_lost
+            else:
+                self._lost_in_row = 0
+            self._last_lost = lost
+            if self._lost_in_row >= self.limits.max_lost_frames_in_row:
+                return "sensor_stale", (f"{self._lost_in_row} frames from the I/O board lost "
+                                        "in a row")
+        return None
+
+    def _check_can(self):
+        can = self._can
+        if can is None:
+            return None
+        now = time.monotonic()
+        beats = can.last_heartbeat  # written by the CAN thread: look up, never iterate
+        for node in can.nodes:
+            seen = beats.get(node)
+            if seen is not None and now - seen > 3 * can.heartbeat_s:
+                return "can_heartbeat", (f"node {node}: no heartbeat for "
+                                         f"{(now - seen) * 1000:.0f} ms")
+        return None
+
+    def _check_adc(self):
+        frame = getattr(self._io, "frame", None) if self._adc else None
+        if frame is None:
+            return None
+        for ch in self._adc:
+            if int(frame.adc[ch]) in ADC_RAILS:
+                return "sensor_saturated", f"ADC channel {ch} at full scale ({frame.adc[ch]})"
+        return None
+
+
+class DeadlineCheck:
+    """Lost cycles: a fault once a tick starts more than `max_late_ms` after its deadline,
+    i.e. the loop is that many periods behind (libfranka stops after 20 lost 1 ms cycles:
+    20 ms). The loop runs missed ticks back to back, so a short stall catches up and passes."""
+
+    def __init__(self, max_late_ms: float | None):
+        self.max_ns = None if max_late_ms is None else max_late_ms * 1e6
+
+    def check(self, lateness_ns: int) -> tuple[str, str] | None:
+        """lateness_ns: how late this tick started (ns)."""
+        if self.max_ns is not None and lateness_ns > self.max_ns:
+            return "deadline", (f"tick started {lateness_ns * 1e-6:.1f} ms late (limit "
+                                f"{self.max_ns * 1e-6:g} ms)")
+        return None
+
+
+def parent_lost(parent_pid: int | None) -> tuple[str, str] | None:
+    """The parent_lost fault when the process that started this one is gone (re-parented)."""
+    if parent_pid is not None and os.getppid() != parent_pid:
+        return "parent_lost", f"parent process {parent_pid} is gone"
+    return None

@@ -15,6 +15,11 @@ acts and the distance metrics count) and `advance` ("reached": a sequential phas
 when its targets are reached, 5.2.2), `coupling.damper` ("along-line": a string's damper),
 per obstacle `nearest` (only the nearest end-effector is repelled), and per-arm
 `[expect.left]` / `[expect.right]` tables.
+
+The estimation keys of issue 5 (docs/estimation.md "In a run"): `[acceleration] source` may
+name an estimator of the bank (accelerometer, ekf-k, ekf-d, ekf-d-prediction), whose
+`[estimation]` table (hil.estimation.settings) is validated here, its `feed` following the
+source; `[plant] antialias_r_ohm` is the stand-in's anti-aliasing resistor (3.4.4).
 """
 
 import json
@@ -26,9 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from drivers.rig import ARMS, HOME_POSE
-from hil.acceleration import ACCELERATION_SOURCES
+from hil.acceleration import ACCELERATION_SOURCES, BANK_FEEDS
 from hil.collision import arm_clearance
 from hil.control.impedance import COMPENSATION_TERMS, spd_matrix
+from hil.estimation.settings import EstimationSettings
 from hil.kinematics import BASES, rig_kinematics
 from hil.model import MODEL_SOURCES
 from hil.safety import SafetyLimits
@@ -143,6 +149,9 @@ class PlantSetup:
     friction: bool = True
     extra_mass_kg: tuple = (0.0, 0.0)
     payload: PayloadSetup | None = None
+    # The accelerometers' anti-aliasing resistor (3.4.4): 1000 ohm = 118 Hz (1 ms),
+    # 1559 ohm = 75.9 Hz (the 6 ms tests of 5.5.3.1); the stand-in's StandInConfig field.
+    antialias_r_ohm: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -179,6 +188,7 @@ class Setup:
     observer: ObserverSetup = field(default_factory=ObserverSetup)
     predictor: PredictorSetup = field(default_factory=PredictorSetup)
     acceleration: AccelerationSetup = field(default_factory=AccelerationSetup)
+    estimation: dict = field(default_factory=dict)  # the [estimation] table, validated
     plant: PlantSetup = field(default_factory=PlantSetup)
     coupling: CouplingSetup | None = None
     obstacles: tuple = ()
@@ -189,6 +199,12 @@ class Setup:
     def total_duration_s(self) -> float:
         return self.duration_s if self.duration_s is not None else sum(
             p.duration_s for p in self.phases)
+
+    def estimation_settings(self) -> EstimationSettings:
+        """The estimator bank's settings: `[estimation]` with `feed` from the source."""
+        data = dict(self.estimation)
+        data.setdefault("feed", BANK_FEEDS.get(self.acceleration.source, "second_difference"))
+        return EstimationSettings.from_dict(data)
 
     def to_dict(self) -> dict:
         """Plain data (the JSON form); `setup_from_dict(s.to_dict())` gives s back."""
@@ -214,7 +230,8 @@ def setup_from_dict(data: dict) -> Setup:
     """Validate plain data and build the Setup; SetupError names the first bad field."""
     top = _table(data, "", {"name", "description", "period_s", "duration_s", "seed", "noise",
                             "arms", "controller", "observer", "predictor", "acceleration",
-                            "phases", "plant", "coupling", "obstacles", "start", "expect"})
+                            "estimation", "phases", "plant", "coupling", "obstacles", "start",
+                            "expect"})
     period = _number(top, "period_s", None, "", positive=True)
     if not PERIOD_RANGE_S[0] <= period <= PERIOD_RANGE_S[1]:
         raise SetupError("period_s", f"must be within 0.1-20 ms, got {period * 1e3:g} ms")
@@ -227,6 +244,7 @@ def setup_from_dict(data: dict) -> Setup:
         raise SetupError("predictor.enabled", "the predictor-corrector works on the observer "
                                               "signal: enable the observer too")
     acceleration = _acceleration(top.get("acceleration", {}), period)
+    estimation = _estimation(top.get("estimation", {}), acceleration, period)
     plant = _plant(top.get("plant", {}))
     coupling = _coupling(top["coupling"]) if "coupling" in top else None
     obstacles = tuple(_obstacle(o, f"obstacles[{i}]")
@@ -241,7 +259,8 @@ def setup_from_dict(data: dict) -> Setup:
                   description=_str(top, "description", "", ""), duration_s=duration,
                   seed=_int(top, "seed", 0, ""), noise=_bool(top, "noise", True, ""),
                   observer=observer, predictor=predictor, acceleration=acceleration,
-                  plant=plant, coupling=coupling, obstacles=obstacles, start=start,
+                  estimation=estimation, plant=plant, coupling=coupling, obstacles=obstacles,
+                  start=start,
                   expect=_expect(top.get("expect", {})))
     return setup
 
@@ -334,9 +353,38 @@ def _acceleration(data, period):
                              _cutoff(t, "filter_hz", 0.0, w, period))
 
 
+def _estimation(data, acceleration, period):
+    """[estimation]: the estimator bank's keys (hil.estimation.settings), for the sources
+    that run the bank; its `feed` follows `[acceleration] source` (and must agree)."""
+    w = "estimation"
+    _table(data, w, {"feed", "second_difference", "accelerometer", "ekf_k", "ekf_d",
+                     "identification"})
+    feed = BANK_FEEDS.get(acceleration.source)
+    if feed is None:
+        if data:
+            raise SetupError(w, "the estimator bank runs with the acceleration sources "
+                                f"{', '.join(BANK_FEEDS)}; the plain second-difference "
+                                "source has no [estimation] keys")
+        return {}
+    if acceleration.filter_hz:
+        raise SetupError("acceleration.filter_hz", f"applies to the second-difference source "
+                                                   f"only; the {acceleration.source!r} source "
+                                                   "takes its filters from [estimation]")
+    if "feed" in data and data["feed"] != feed:
+        raise SetupError(f"{w}.feed", f"the acceleration source {acceleration.source!r} feeds "
+                                      f"{feed!r} to the observer, got {data['feed']!r}")
+    try:
+        settings = EstimationSettings.from_dict({**data, "feed": feed}, w)
+        settings.check_period(period, w)
+    except ValueError as exc:
+        field_, _, reason = str(exc).partition(": ")
+        raise SetupError(field_, reason) from None
+    return data
+
+
 def _plant(data):
     w = "plant"
-    t = _table(data, w, {"friction", "extra_mass_kg", "payload"})
+    t = _table(data, w, {"friction", "extra_mass_kg", "payload", "antialias_r_ohm"})
     mass = _vector(t.get("extra_mass_kg", [0.0, 0.0]), f"{w}.extra_mass_kg")
     if np.any(mass < 0):
         raise SetupError(f"{w}.extra_mass_kg", f"masses must be >= 0 kg, got {mass.tolist()}")
@@ -345,7 +393,8 @@ def _plant(data):
         p = _table(t["payload"], f"{w}.payload", {"stiffness", "damping", "rest_length"})
         payload = PayloadSetup(*(_number(p, k, None, f"{w}.payload", nonneg=True)
                                  for k in ("stiffness", "damping", "rest_length")))
-    return PlantSetup(_bool(t, "friction", True, w), tuple(float(m) for m in mass), payload)
+    return PlantSetup(_bool(t, "friction", True, w), tuple(float(m) for m in mass), payload,
+                      _number(t, "antialias_r_ohm", 1000.0, w, positive=True))
 
 
 def _coupling(data):
@@ -609,6 +658,8 @@ def _plain(obj):
                "acceleration": d["acceleration"],
                "phases": [_phase_plain(p) for p in obj.phases],
                "plant": _drop_none(d["plant"]), "expect": dict(obj.expect)}
+        if obj.estimation:
+            out["estimation"] = obj.estimation
         if obj.duration_s is not None:
             out["duration_s"] = obj.duration_s
         if obj.coupling is not None:

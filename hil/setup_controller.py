@@ -3,7 +3,9 @@
 `SetupController.step(tick, m)` is read -> estimate -> control -> safety (the loop writes):
 
 * estimate: joint velocity and acceleration from the setup's `[acceleration]` source
-  (`hil.acceleration.ACCELERATION_SOURCES`; any object with `update(q)`, `qd`, `qdd`, `lag`);
+  (`hil.acceleration.ACCELERATION_SOURCES`; any object with `update(q, accel, tau_applied)`,
+  `qd`, `qdd`, `lag`; tau_applied is the torque this controller returned last tick, zero
+  after a restart); the estimator bank's sources also publish every estimate (`est.*`);
 * control: the phase (`hil.dual_arm.PhaseSchedule`: by duration or on reaching the targets),
   its targets, the virtual forces (`hil.dual_arm.virtual_forces`: the inter-arm impedance
   while the string is grasped, obstacles), the controller and, if enabled, the perturbation
@@ -34,7 +36,7 @@ import numpy as np
 from numba import njit
 
 from drivers.rig import ARMS, RigDescription
-from hil.acceleration import ACCELERATION_SOURCES
+from hil.acceleration import ACCELERATION_SOURCES, BANK_FEEDS
 from hil.control.impedance import (
     COMPENSATION_TERMS,
     ThreePartImpedance,
@@ -111,10 +113,23 @@ def phase_targets(setup: Setup, start_x: np.ndarray) -> np.ndarray:
     return out
 
 
-def make_estimator(setup: Setup):
-    """The setup's joint velocity / acceleration estimator (the pluggable estimate step)."""
+def make_estimator(setup: Setup, rig: RigDescription | None = None):
+    """The setup's joint velocity / acceleration estimator (the pluggable estimate step);
+    the bank's sources take the accelerometer radii of `rig`, and hil.model.ArmModel's
+    physical parameters for l1 and EKF-D's "controller" model (`[estimation.ekf_d] model`
+    picks another)."""
     acc = setup.acceleration
-    return ACCELERATION_SOURCES[acc.source](setup.period_s, acc.filter_hz or None)
+    if acc.source not in BANK_FEEDS:
+        return ACCELERATION_SOURCES[acc.source](setup.period_s, acc.filter_hz or None)
+    rig = rig or RigDescription()
+    radius = np.full((2, 2), np.nan)
+    for a in rig.accels:
+        radius[ARMS.index(a.arm), "xy".index(a.axis)] = a.radius_m
+    if np.any(np.isnan(radius)):
+        raise ValueError(f"acceleration.source {acc.source!r}: the estimator bank needs an x "
+                         "and a y accelerometer on every arm of the rig")
+    return ACCELERATION_SOURCES[acc.source](setup.period_s, None, setup.estimation_settings(),
+                                            None, radius)
 
 
 def _segment_poses(kin, elbow, targets, home_q):
@@ -244,7 +259,8 @@ class SetupController:
     counters are cleared; `start_pose` is the setup's `[start]` (home_q without one), where
     the loop moves with the joint PD while configuring."""
 
-    def __init__(self, setup: Setup, home_q, duration_s: float | None = None, truth=None):
+    def __init__(self, setup: Setup, home_q, duration_s: float | None = None, truth=None,
+                 rig: RigDescription | None = None):
         self.setup = setup
         self.period_s = period = setup.period_s
         self.start_pose = start_pose(setup, home_q)
@@ -255,7 +271,9 @@ class SetupController:
         duration = duration_s if duration_s is not None else setup.total_duration_s
         self.n_ticks = max(1, round(duration / period))
         self.schedule = PhaseSchedule(setup, self.targets, period)
-        self.est = make_estimator(setup)
+        self.rig = rig
+        self.est = make_estimator(setup, rig)
+        self._tau_last = np.zeros((2, 2))
         self.stack = ControlStack(setup, self.kinematics, self.targets, self.start_pose,
                                   self.est.lag)
         self.safety = self._safety()
@@ -343,6 +361,10 @@ class SetupController:
         if st.virtual:
             s["f_v"] = t.add_array(ee_names("", "f_v."), (2, 2), unit="N",
                                    description="virtual force on the end-effector")
+        names = getattr(self.est, "names", None)
+        if names:
+            s["est"] = t.add_array(names, (len(names),),
+                                   description="estimator bank signal (docs/estimation.md)")
         self._i_phase = t.add("exp.phase", description="phase index of the setup")
         self._i_grasped = t.add("exp.grasped", initial=float(self.stack.grasped[0]),
                                 description="1 while the string is grasped (coupling acts)")
@@ -369,6 +391,7 @@ class SetupController:
         self.q_d = v.get("q_d")
         self.clear = v.get("clear")
         self.x_true = v.get("true")
+        self.est_values = v.get("est")
         self.stack.bind(**{k: v[k] for k in ("x", "xd", "qdd_c", "m2", "k2", "b2", "comp",
                                              "gain", "delta", "coupling", "obstacles", "f_v",
                                              "pd_k", "pd_b") if k in v})
@@ -410,12 +433,12 @@ class SetupController:
     # -- the tick -----------------------------------------------------------------------------
     def warmup(self, m):
         """Run every compiled path a few times on throw-away copies (no state kept)."""
-        est = make_estimator(self.setup)
+        est = make_estimator(self.setup, self.rig)
         stack = ControlStack(self.setup, self.kinematics, self.targets, self.start_pose,
                              est.lag, self.stack.M)
         safety = self._safety()
         for _ in range(3):
-            est.update(m.q)
+            est.update(m.q, m.accel, np.zeros((2, 2)))
             tau = stack.update(m.q, est.qd, est.qdd, 0, self._target_rows[0])
             safety.check(0.0, m, est.qd, stack.x, tau)
         if self.truth is not None:
@@ -425,7 +448,7 @@ class SetupController:
         k = self._k
         q = m.q
         est = self.est
-        est.update(q)
+        est.update(q, m.accel, self._tau_last)
         ph = self.schedule.step(k, self.stack.x)  # x of the last tick (reached phases)
         x_d = self.x_d
         np.copyto(x_d, self._target_rows[ph])
@@ -436,6 +459,9 @@ class SetupController:
         reason = safety.check(k * self.period_s, m, est.qd, self.stack.x, tau)
         np.copyto(self.qd, est.qd)
         np.copyto(self.qdd, est.qdd)
+        np.copyto(self._tau_last, tau)
+        if self.est_values is not None:
+            np.copyto(self.est_values, est.values)
         v = self.values
         v[self._i_phase] = ph
         v[self._i_grasped] = self.stack.grasped[ph]
@@ -466,7 +492,8 @@ class SetupController:
 
     def on_resume(self, tick: int, m):
         """Go on from the pose the hold kept, with fresh estimator and observer histories."""
-        self.est = make_estimator(self.setup)
+        self.est = make_estimator(self.setup, self.rig)
+        self._tau_last[...] = 0.0
         self.stack.restart_observer()
 
 
@@ -507,9 +534,9 @@ def setup_parts(setup: Setup, duration_s: float | None = None,
     payload = None if p.payload is None else (p.payload.stiffness, p.payload.damping,
                                               p.payload.rest_length)
     cfg = standin_config(rig, plant=plant_config(p.friction, p.extra_mass_kg, payload),
-                         seed=setup.seed, noise=setup.noise)
+                         antialias_r_ohm=p.antialias_r_ohm, seed=setup.seed, noise=setup.noise)
     io, standin = open_lockstep(rig, cfg, period_s=setup.period_s)
-    ctrl = SetupController(setup, home_pose(rig), duration_s, truth=PlantTruth(standin))
+    ctrl = SetupController(setup, home_pose(rig), duration_s, truth=PlantTruth(standin), rig=rig)
     return LoopParts(io=io, controller=ctrl, holder=PoseHold(design_gains(), setup.period_s),
                      close=io.close)
 
@@ -531,6 +558,6 @@ def free_parts(setup: dict, connection: dict, duration_s: float | None = None) -
     rig = RigDescription.from_dict(connection["rig"]) if connection.get("rig") else \
         RigDescription()
     io = open_rig_io(rig, connection)
-    ctrl = SetupController(s, home_pose(rig), duration_s)
+    ctrl = SetupController(s, home_pose(rig), duration_s, rig=rig)
     return LoopParts(io=io, controller=ctrl, holder=PoseHold(design_gains(), s.period_s),
                      close=io.close)

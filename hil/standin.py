@@ -26,8 +26,10 @@ from firmware_sim.server import StandInServer
 
 
 def standin_config(rig: RigDescription, plant: PlantConfig | None = None,
-                   **options) -> StandInConfig:
-    """A stand-in wired like `rig`; `options` set StandInConfig fields (seed, noise, ...)."""
+                   antialias_r_ohm: float = 1000.0, **options) -> StandInConfig:
+    """A stand-in wired like `rig`; `antialias_r_ohm` is the resistor of the accelerometers'
+    anti-aliasing filter (3.4.4: 1000 ohm = 118 Hz, 1559 ohm = 75.9 Hz with C = 0.1 uF);
+    `options` set other StandInConfig fields (seed, noise, ...)."""
     joints = []
     for k, j in enumerate(sorted(rig.joints, key=lambda j: (ARMS.index(j.arm), j.joint))):
         joints.append(JointWiring(arm=ARMS.index(j.arm), joint=j.joint - 1,
@@ -47,7 +49,7 @@ def standin_config(rig: RigDescription, plant: PlantConfig | None = None,
         # The virtual CAN bus is process-wide by channel name: one channel per stand-in.
         options.setdefault("can_channel", f"standin-{os.getpid()}-{next(_channels)}")
     return dataclasses.replace(base, plant=plant, joints=tuple(joints), accels=tuple(accels),
-                               **options)
+                               antialias_r_ohm=float(antialias_r_ohm), **options)
 
 
 _channels = itertools.count()

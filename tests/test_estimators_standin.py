@@ -153,7 +153,7 @@ def test_bank_is_the_four_estimators_and_names_its_signals():
     assert bank.signal("est.second_difference.right.qdd1") == sd.qdd[1, 0]
     assert bank.signal("est.accelerometer.left.qdd2") == ac.qdd[0, 1]
     assert bank.signal("est.ekf_k.left.qd2") == ek.x[0, 3]
-    assert bank.signal("ident.left.1.phi3") == bank.identifier.theta[0, 0, 2]
+    assert bank.signal("ident.left.joint1.phi3") == bank.identifier.theta[0, 0, 2]
     assert bank.identifier.samples > 0
 
 

@@ -1,11 +1,10 @@
-"""Every setup under examples/ (and its subfolders, e.g. examples/thesis/) runs through
-`python -m hil run --json` as a real subprocess and meets its `[expect]` table.
+"""Every setup in examples/, and a selection of examples/thesis/ (one per acceleration
+source, period and kind of experiment), runs through `python -m hil run --json` as a real
+subprocess and meets its `[expect]` table. All 80 thesis files run in process in
+tests/test_thesis_examples.py; as subprocesses (about 6 s each) they would add minutes.
 
 Each example runs its full duration (its claims, e.g. reached, need it); the subprocesses run
 two at a time (this box has two cores) and only for the examples selected in this session.
-A file whose acceleration source is not registered yet (the EKFs and the accelerometer method,
-being integrated into `hil.acceleration.ACCELERATION_SOURCES`) is an expected failure, not
-strict (as in tests/test_thesis_examples.py): it runs for real once the source exists.
 """
 
 import json
@@ -23,19 +22,27 @@ from hil.acceleration import ACCELERATION_SOURCES
 from hil.loop.recorder import load_trace, missing_ticks
 
 ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = sorted((ROOT / "examples").rglob("*.toml"))
+THESIS_HEADLESS = (
+    "fig5-04-b-obstacle-p2-to-p1",  # obstacle, second difference, 1 ms
+    "fig5-06-two-phase",  # dual arm, phases, 5 ms
+    "fig5-19-dual-string",  # the stand-in's string
+    "fig5-33-observer-accelerometer",  # accelerometer source
+    "fig5-49-b-2ms-predictor",  # 2 ms, predictor
+    "fig5-61-ekfk-observer-cc-friction",  # ekf-k, 6 ms, 75.9 Hz anti-aliasing
+    "fig5-77-c-ekfd",  # ekf-d
+    "fig5-79-b-ekfd-kalman-prediction",  # ekf-d-prediction
+    "fig5-81-b-second-difference-am-prediction",  # second difference at 6 ms
+)
+EXAMPLES = sorted((ROOT / "examples").glob("*.toml")) + [
+    ROOT / "examples" / "thesis" / f"{stem}.toml" for stem in THESIS_HEADLESS]
 KEYS = ("status", "fault", "ticks", "period_s", "overruns", "compute_us", "lateness_us", "arms",
         "expect", "trace_file")
 TIMEOUT_S = 600
 
 
 def example(path: Path):
-    """The parameter for one file, an expected failure while its estimator is missing."""
-    source = tomllib.loads(path.read_text()).get("acceleration", {}).get(
-        "source", "second-difference")
-    marks = [] if source in ACCELERATION_SOURCES else [pytest.mark.xfail(
-        reason=f"estimator not integrated yet: acceleration source {source!r}", strict=False)]
-    return pytest.param(path, marks=marks, id=str(path.relative_to(ROOT / "examples")))
+    """The parameter for one file, named by its path under examples/."""
+    return pytest.param(path, id=str(path.relative_to(ROOT / "examples")))
 
 
 def hil_run(path: Path, out: Path, *args) -> subprocess.CompletedProcess:
@@ -61,8 +68,11 @@ def runs(request, tmp_path_factory):
 
 
 def test_examples_exist():
-    assert len(EXAMPLES) >= 8
-    assert all(p.suffix == ".toml" for p in EXAMPLES)
+    assert len(EXAMPLES) >= 8 + len(THESIS_HEADLESS)
+    assert all(p.suffix == ".toml" and p.is_file() for p in EXAMPLES)
+    sources = {tomllib.loads(p.read_text()).get("acceleration", {}).get(
+        "source", "second-difference") for p in EXAMPLES}
+    assert sources == set(ACCELERATION_SOURCES)  # every source runs headless once
 
 
 @pytest.mark.parametrize("path", [example(p) for p in EXAMPLES])

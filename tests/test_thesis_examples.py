@@ -38,18 +38,9 @@ def source_of(path: Path) -> str:
     return raw.get("acceleration", {}).get("source", "second-difference")
 
 
-def missing(stem: str) -> str | None:
-    """The acceleration source a file needs and the registry lacks, or None."""
-    src = source_of(HERE / f"{stem}.toml")
-    return None if src in ACCELERATION_SOURCES else src
-
-
 @functools.cache
 def result(stem: str):
     """The run of examples/thesis/<stem>.toml (one run per file for the whole module)."""
-    src = missing(stem)
-    if src is not None:
-        pytest.xfail(f"estimator not integrated yet: acceleration source {src!r}")
     return run_setup(load_setup(HERE / f"{stem}.toml"))
 
 
@@ -69,15 +60,26 @@ def hausdorff(a: str, b: str, arm: int = 0) -> float:
     return float(max(d.min(axis=0).max(), d.min(axis=1).max()))
 
 
-def needs(*stems):
-    """xfail (not strict) while a run of the comparison lacks its acceleration source."""
-    srcs = sorted({s for s in map(missing, stems) if s is not None})
-    return pytest.mark.xfail(bool(srcs), reason=f"estimator not integrated yet: {srcs}",
-                             strict=False)
-
-
 def not_reproduced(reason: str):
     return pytest.mark.xfail(reason=f"not reproduced: {reason}", strict=True)
+
+
+def pair(a: str, b: str, reason: str | None = None):
+    """A comparison's two runs; with a reason, a strict xfail (README says why)."""
+    return pytest.param(a, b, marks=not_reproduced(reason)) if reason else (a, b)
+
+
+# Why comparisons of the estimator runs do not reproduce (README, docs/estimation.md).
+IDENTIFIED_MODELS = ("the identified parameters of 4.1.3 are the thesis's rig's, not the "
+                     "stand-in's (gamma 0.007 against 0.088): compensating V and F with them "
+                     "adds model error the 0.8-share observer only partly removes")
+EKF_D_MODEL = ("EKF-D's acceleration follows the controller's model (no viscous friction, "
+               "4.41 N m Coulomb against the plant's 3.53) between its corrections, so the "
+               "observer sees less of the model's error than from EKF-K or the second "
+               "difference")
+PREDICTION = ("at 6 ms the observer's lag is mostly its 20 Hz filter (about 11 ms); a "
+              "one-period prediction does not straighten the path (within 0.3 mm, "
+              "either sign)")
 
 
 def test_every_listed_figure_has_its_files():
@@ -85,19 +87,15 @@ def test_every_listed_figure_has_its_files():
     assert figs == set(FIGURES)
     assert len(FILES) == 80  # 79 curves and the 1 ms variant of fig. 5-6
     for p in FILES:
-        setup = load_setup(p) if source_of(p) in ACCELERATION_SOURCES else None
+        assert source_of(p) in ACCELERATION_SOURCES, p.name
+        setup = load_setup(p)
         text = p.read_text()
         assert re.search(rf"Fig\. 5-{int(p.name[5:7])}\b", text), p.name  # cited inside
         assert "[expect]" in text, p.name
-        if setup is not None:
-            assert setup.expect and setup.name == p.stem
+        assert setup.expect and setup.name == p.stem
 
 
-@pytest.mark.parametrize("path", [
-    pytest.param(p, marks=pytest.mark.xfail(source_of(p) not in ACCELERATION_SOURCES,
-                                            reason="estimator not integrated yet",
-                                            strict=False))
-    for p in FILES], ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.stem)
 def test_file_meets_its_expectations(path):
     r = result(path.stem)
     failed = [e for e in r.expectations if not e["passed"]]
@@ -142,7 +140,6 @@ def test_large_steady_state_error_without_friction_compensation_5_32():
         3 * final("fig5-31-analytic-full-no-observer")
 
 
-@needs("fig5-33-observer-accelerometer")
 def test_accelerometers_straighten_the_observer_runs_5_33():
     """"Better results which is closer to a straight line trajectory are obtained when
     accelerometer signals are incorporated" (5-33 against 5-31), and 5-28's second-difference
@@ -154,20 +151,21 @@ def test_accelerometers_straighten_the_observer_runs_5_33():
     assert d33 < dev("fig5-03-a-p1-to-p2")
 
 
-@needs("fig5-44-a-no-predictor")
+@not_reproduced("on G2 the accelerometer estimate's own 20 Hz filter (lag about 15 ms, "
+                "docs/estimation.md) costs more than its lower noise gains: 4.11 against "
+                "3.83 mm; on G1 (fig. 5-33) it is straighter")
 def test_accelerometers_straighten_the_observer_runs_geometry_2():
     """5-29 (second difference, G2) against its accelerometer counterpart on G2 (5-44-a)."""
     assert dev("fig5-44-a-no-predictor") < dev("fig5-29-observer-second-difference-geometry-2")
 
 
-@needs("fig5-34-observer-accelerometer-identified-inertia")
 def test_identified_inertia_almost_identical_5_34():
     """"In both cases, the results were almost identical": within 2 mm (README)."""
     assert hausdorff("fig5-34-observer-accelerometer-identified-inertia",
                      "fig5-33-observer-accelerometer") <= ALMOST_IDENTICAL
 
 
-@needs("fig5-35-identified-full-plus-observer")
+@not_reproduced(IDENTIFIED_MODELS + ": 3.09 mm against 1.80 mm for fig. 5-33")
 def test_full_identified_compensation_plus_observer_is_best_5_35():
     """Fig. 5-36: "better results are provided when a perturbation observer is used with full
     compensation of all dynamic terms using identified parameters"."""
@@ -195,7 +193,7 @@ PREDICTOR_PAIRS = [("fig5-43-a-no-predictor", "fig5-43-b-predictor"),
                    ("fig5-48-a-full-gain-no-predictor", "fig5-48-b-full-gain-predictor")]
 
 
-@pytest.mark.parametrize("a, b", [pytest.param(a, b, marks=needs(a, b))
+@pytest.mark.parametrize("a, b", [(a, b)
                                   for a, b in PREDICTOR_PAIRS])
 def test_predictor_hardly_matters_at_1_ms(a, b):
     """5.4.1 tests 1-6: "very similar", "almost identical" with and without the predictor at
@@ -204,7 +202,7 @@ def test_predictor_hardly_matters_at_1_ms(a, b):
 
 
 @pytest.mark.parametrize("a, b", [
-    pytest.param(a, b, marks=needs(a, b)) for a, b in (
+    (a, b) for a, b in (
         ("fig5-45-a-extra-mass-no-predictor", "fig5-43-a-no-predictor"),
         ("fig5-46-a-extra-mass-no-predictor", "fig5-44-a-no-predictor"))])
 def test_observer_robust_to_the_extra_mass(a, b):
@@ -213,8 +211,13 @@ def test_observer_robust_to_the_extra_mass(a, b):
     assert hausdorff(a, b) <= 0.005
 
 
+SHARE = ("with share 0.8 the arm ends 4.4 (G2: 6.5) mm short, the part of the perturbation "
+         "(friction included) the observer leaves; with share 1 within 0.3 mm: the paths "
+         "are 4.4-6.6 mm apart")
+
+
 @pytest.mark.parametrize("full, partial", [
-    pytest.param(f, p, marks=needs(f, p)) for f, p in (
+    pair(f, p, SHARE) for f, p in (
         ("fig5-47-a-full-gain-no-predictor", "fig5-45-a-extra-mass-no-predictor"),
         ("fig5-47-b-full-gain-predictor", "fig5-45-b-extra-mass-predictor"),
         ("fig5-48-a-full-gain-no-predictor", "fig5-46-a-extra-mass-no-predictor"),
@@ -225,22 +228,24 @@ def test_full_observer_share_almost_identical_to_partial(full, partial):
 
 
 @pytest.mark.parametrize("a, b", [
-    pytest.param(a, b, marks=needs(a, b)) for a, b in (
-        ("fig5-49-a-2ms-no-predictor", "fig5-49-b-2ms-predictor"),
-        ("fig5-50-a-2ms-no-predictor", "fig5-50-b-2ms-predictor"))])
+    pair("fig5-49-a-2ms-no-predictor", "fig5-49-b-2ms-predictor"),
+    pair("fig5-50-a-2ms-no-predictor", "fig5-50-b-2ms-predictor",
+         "on G2 the predictor's effect is sub-millimetre and of the other sign (4.21 against "
+         "4.15 mm); the observer's lag is mostly its 20 Hz filter")])
 def test_predictor_helps_at_2_ms(a, b):
     """Tests 7, 8: "end-effector behaviour improved in the cases using the predictor"."""
     assert dev(b) < dev(a)
 
 
 @pytest.mark.parametrize("better, worse", [
-    pytest.param(b, w, marks=needs(b, w)) for b, w in (
-        ("fig5-62-ekfk-models-plus-observer", "fig5-61-ekfk-observer-cc-friction"),
-        ("fig5-65-ekfk-models-plus-observer-geometry-2",
-         "fig5-64-ekfk-observer-cc-friction-geometry-2"),
-        ("fig5-67-ekfd-observer-cc-friction", "fig5-61-ekfk-observer-cc-friction"),
-        ("fig5-70-ekfd-observer-cc-friction-geometry-2",
-         "fig5-64-ekfk-observer-cc-friction-geometry-2"))])
+    pair("fig5-62-ekfk-models-plus-observer", "fig5-61-ekfk-observer-cc-friction",
+         IDENTIFIED_MODELS),
+    pair("fig5-65-ekfk-models-plus-observer-geometry-2",
+         "fig5-64-ekfk-observer-cc-friction-geometry-2", IDENTIFIED_MODELS),
+    pair("fig5-67-ekfd-observer-cc-friction", "fig5-61-ekfk-observer-cc-friction",
+         EKF_D_MODEL),
+    pair("fig5-70-ekfd-observer-cc-friction-geometry-2",
+         "fig5-64-ekfk-observer-cc-friction-geometry-2")])
 def test_kalman_filter_comparisons_strict(better, worse):
     """5.5.3.2 test 2 "closer to a straight line ... with respect to test #1" (5-62, 5-65);
     5-73/5-74 "the Kalman filter based on the Dynamic model provided better results than the
@@ -249,18 +254,22 @@ def test_kalman_filter_comparisons_strict(better, worse):
 
 
 @pytest.mark.parametrize("better, worse", [
-    pytest.param(b, w, marks=needs(b, w)) for b, w in (
-        ("fig5-68-ekfd-models-plus-observer", "fig5-67-ekfd-observer-cc-friction"),
-        ("fig5-71-ekfd-models-plus-observer-geometry-2",
-         "fig5-70-ekfd-observer-cc-friction-geometry-2"),
-        ("fig5-77-c-ekfd", "fig5-77-a-second-difference"),
-        ("fig5-77-c-ekfd", "fig5-77-b-ekfk"),
-        ("fig5-78-b-ekfk-models", "fig5-78-a-second-difference-models"),
-        ("fig5-78-c-ekfd-models", "fig5-78-a-second-difference-models"),
-        ("fig5-79-b-ekfd-kalman-prediction", "fig5-79-a-ekfd-no-prediction"),
-        ("fig5-80-b-ekfd-kalman-prediction", "fig5-80-a-ekfd-no-prediction"),
-        ("fig5-82-b-ekfk-am-prediction", "fig5-82-a-ekfk-no-prediction"),
-        ("fig5-83-b-ekfd-am-prediction", "fig5-83-a-ekfd-no-prediction"))])
+    pair("fig5-68-ekfd-models-plus-observer", "fig5-67-ekfd-observer-cc-friction",
+         IDENTIFIED_MODELS),
+    pair("fig5-71-ekfd-models-plus-observer-geometry-2",
+         "fig5-70-ekfd-observer-cc-friction-geometry-2", IDENTIFIED_MODELS),
+    pair("fig5-77-c-ekfd", "fig5-77-a-second-difference", EKF_D_MODEL),
+    pair("fig5-77-c-ekfd", "fig5-77-b-ekfk", EKF_D_MODEL),
+    pair("fig5-78-b-ekfk-models", "fig5-78-a-second-difference-models"),
+    pair("fig5-78-c-ekfd-models", "fig5-78-a-second-difference-models"),
+    pair("fig5-79-b-ekfd-kalman-prediction", "fig5-79-a-ekfd-no-prediction",
+         "EKF-D's one-step prediction is no better an acceleration than its estimate "
+         "(docs/estimation.md): 2.57 against 2.52 mm"),
+    pair("fig5-80-b-ekfd-kalman-prediction", "fig5-80-a-ekfd-no-prediction",
+         "EKF-D's one-step prediction is no better an acceleration than its estimate "
+         "(docs/estimation.md): 4.36 against 4.35 mm"),
+    pair("fig5-82-b-ekfk-am-prediction", "fig5-82-a-ekfk-no-prediction", PREDICTION),
+    pair("fig5-83-b-ekfd-am-prediction", "fig5-83-a-ekfd-no-prediction", PREDICTION)])
 def test_slight_improvements(better, worse):
     """"improved, slightly" (5-68, 5-71), "EKF-D gave slightly better results" (5-77), "the
     trajectory based on extended Kalman filters was slightly better" (5-78), "prediction

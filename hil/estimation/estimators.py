@@ -12,7 +12,7 @@ Per tick, after reading the measurement and before the controller:
 
 Signals (arm = left/right, j = 1/2): est.<method>.<arm>.qdd<j> for the four methods,
 est.ekf_k|ekf_d.<arm>.q<j>, .qd<j>, .qdd<j>_pred, .nis; est.<arm>.qdd<j> and
-est.<arm>.qdd<j>_pred (the feed); ident.<arm>.<j>.phi<i> when identification is on.
+est.<arm>.qdd<j>_pred (the feed); ident.<arm>.joint<j>.phi<i> when identification is on.
 """
 
 import numpy as np
@@ -241,7 +241,7 @@ class EstimatorBank:
             for a in range(n):
                 for j in range(2):
                     for i in range(self.identifier.n):
-                        self.names.append(f"ident.{ARMS[a]}.{j + 1}.phi{i + 1}")
+                        self.names.append(f"ident.{ARMS[a]}.joint{j + 1}.phi{i + 1}")
         size = len(self.names)
         self.values = np.zeros(size) if values is None else values
         if self.values.shape != (size,) or self.values.dtype != np.float64:

@@ -34,6 +34,10 @@ from hil.loop.states import IllegalTransition, RunState, RunStateMachine
 from hil.loop.symbols import SymbolTable
 from hil.loop.timing import Pacer, Realtime, RealtimeReport, RealtimeRequest, RunGuard
 from hil.loop.trigger import Trigger, TriggerConfig
+from hil.safety import FAULT_REASONS, DeadlineCheck, RigChecks, SafetyLimits, parent_lost
+
+# Words of the loop's own fault messages before the reason codes (hil.run_summary matches them).
+_LOOP_WORDS = {"estop": "enable input off (e-stop): ", "drive_alarm": "drive alarm: "}
 
 
 class Status(IntEnum):
@@ -58,6 +62,12 @@ class LoopConfig:
     late_tolerance_s: float | None = None  # a tick later than this is flagged (None: T/10)
     max_late_in_row: int | None = None  # fault after this many late ticks in a row
     max_lost_frames_in_row: int | None = 20
+    # Late for longer than this (ms) faults with "deadline"; 100 ms passes this VM's ~25 ms
+    # stalls; a real rig at 1 kHz: 20 ms (libfranka's 20 lost cycles). None: off.
+    max_late_ms: float | None = 100.0
+    parent_pid: int | None = None  # fault with "parent_lost" once this process is gone
+    flight_record_path: str | None = None  # where a fault writes the last seconds of the ring
+    flight_record_s: float = 5.0
     realtime: RealtimeRequest | None = None
     wait_for_start_s: float | None = None  # stay armed until a start command (<= this long)
     calibrate_ticks: int = 200
@@ -103,6 +113,8 @@ class LoopResult:
     transitions: list = field(default_factory=list)
     realtime: dict = field(default_factory=dict)
     configure: dict = field(default_factory=dict)
+    safe_stop: str = ""  # after a fault: what the safe stop did, or why it failed
+    flight_record: dict = field(default_factory=dict)  # hil.flight_record's summary
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -126,7 +138,9 @@ class Loop:
         self.names = names = segment_names(prefix)
         self.table = table = SymbolTable()
         self._register_loop_symbols(table)
-        self.signals = RigSignals(cfg.max_lost_frames_in_row)
+        self.signals = RigSignals()
+        self.checks = RigChecks(SafetyLimits(
+            max_lost_frames_in_row=cfg.max_lost_frames_in_row or 1 << 62), io=self.io)
         self.signals.register(table)
         for part in (self.controller, self.holder):
             if hasattr(part, "register"):
@@ -153,6 +167,8 @@ class Loop:
         self.realtime_report = RealtimeReport()
         self.configure_report: dict = {}
         self.result: LoopResult | None = None
+        self.flight_record: dict | None = None
+        self.safe_stop: str | None = None
 
     # -- symbols of the loop itself ---------------------------------------------------------
     def _register_loop_symbols(self, t: SymbolTable):
@@ -164,6 +180,9 @@ class Loop:
         self._i_nlate = t.add("loop.late_ticks", description="ticks flagged late so far")
         self._i_nover = t.add("loop.overruns", description="ticks whose compute exceeded T")
         self._i_held = t.add("loop.held", description="1 while held")
+        self._i_fault = t.add("loop.fault", description="0, or 1 + the index of the loop's "
+                                                        "fault in hil.safety.FAULT_REASONS "
+                                                        f"({len(FAULT_REASONS) + 1}: another)")
 
     def _publish_state(self, state: RunState):
         if self.table.values is not None:
@@ -262,7 +281,7 @@ class Loop:
         self.ring.prefault()
         for _ in range(3):
             self.signals.publish(m)
-            self.signals.check(m)
+            RigChecks(self.checks.limits).check(m)
             torque_reason(self._zero)
             self.signals.publish_tau(self._zero)
         self.signals.publish_tau(self._zero)
@@ -279,6 +298,8 @@ class Loop:
         tol_ns = round((cfg.late_tolerance_s if cfg.late_tolerance_s is not None
                         else period_s / 10) * 1e9)
         max_late = cfg.max_late_in_row
+        checks, deadline, ppid = self.checks, DeadlineCheck(cfg.max_late_ms), cfg.parent_pid
+        i_fault, other = self._i_fault, len(FAULT_REASONS) + 1
         duration = self.duration_ticks
         i_tick, i_t, i_comp, i_late = self._i_tick, self._i_t, self._i_compute, self._i_late
         i_nlate, i_nover, i_held = self._i_nlate, self._i_nover, self._i_held
@@ -302,9 +323,12 @@ class Loop:
                 m = io.read()
                 self._m = m
                 sig.publish(m)
-                reason = sig.check(m)
-                if reason is not None:
+                fault = (checks.check(m) or parent_lost(ppid)
+                         or deadline.check(lateness))
+                if fault is not None:
                     status = Status.SENSOR
+                    reason = f"{fault[0]}: {_LOOP_WORDS.get(fault[0], '')}{fault[1]}"
+                    values[i_fault] = FAULT_REASONS.index(fault[0]) + 1
                 else:
                     tau, status = (holder if held else ctrl).step(tick, m)
                     if status != Status.OK:
@@ -314,10 +338,13 @@ class Loop:
                         reason = torque_reason(tau)
                         if reason is not None:
                             status = Status.FAULT
+                            values[i_fault] = FAULT_REASONS.index("nan_in_command") + 1
             except Exception as exc:  # a failure in a tick becomes a fault, never escapes
                 status, reason = Status.FAULT, f"{type(exc).__name__} in tick: {exc}"
             if status != Status.OK:
                 tau = zero
+                if status != Status.FINISHED and values[i_fault] == 0:
+                    values[i_fault] = other
             try:
                 io.write(tau)
             except Exception as exc:
@@ -436,7 +463,7 @@ class Loop:
         if sm.state in (RunState.RUNNING, RunState.HELD, RunState.ARMED, RunState.STOPPING):
             if status not in (Status.OK, Status.FINISHED):
                 sm.fault(reason or Status(status).name.lower(), tick)
-                self._safe_zero()
+                self.safe_stop = self._safe_zero() or "zero torque, drives disabled"
             else:
                 if sm.state is not RunState.STOPPING:
                     sm.move(RunState.STOPPING, tick,
@@ -447,6 +474,8 @@ class Loop:
                 else:
                     sm.move(RunState.DONE, tick, "stopped")
         self.ring.close_writer()
+        if sm.state is RunState.FAULTED and self.config.flight_record_path:
+            self._write_flight_record()
         n_late, n_over, max_c, mean_c = stats
         self.result = LoopResult(
             state=sm.state.label, ticks=self.ring.head, fault_reason=sm.fault_reason,
@@ -455,21 +484,42 @@ class Loop:
             param_log=[asdict(c) for c in self.params.log],
             transitions=[{"tick": t.tick, "from": t.source.label, "to": t.target.label,
                           "reason": t.reason} for t in sm.history],
-            realtime=self.realtime_report.to_dict(), configure=self.configure_report)
+            realtime=self.realtime_report.to_dict(), configure=self.configure_report,
+            safe_stop=self.safe_stop or "", flight_record=self.flight_record or {})
         self.commands.reply({"event": "ended", "state": sm.state.label, "ticks": self.ring.head,
                              "fault_reason": sm.fault_reason, "fault_tick": sm.fault_tick})
         return self.result
 
     def _safe_zero(self) -> str | None:
-        """Zero torque and servo off; the reason if that failed."""
+        """Zero torque and servo off (NSK chain: servo off; CiA-402: Shutdown, no torque); the
+        reason if that failed. When the rig's disable stops at one drive (a CiA-402 drive in
+        fault refuses Shutdown), every drive is still switched off on its own."""
+        io = self.io
         try:
-            if hasattr(self.io, "disable"):
-                self.io.disable()
+            if hasattr(io, "disable"):
+                io.disable()
             else:
-                self.io.write(self._zero)
+                io.write(self._zero)
         except Exception as exc:  # report it; the board's watchdog still drops torque
-            return f"zero torque failed: {type(exc).__name__}: {exc}"
+            failed = [f"{type(exc).__name__}: {exc}"]
+            try:
+                io.write(self._zero)
+            except Exception as again:  # the bridge and CAN watchdogs remain
+                failed.append(f"zero torque: {type(again).__name__}: {again}")
+            failed += _servo_off_each(io)
+            return "safe stop incomplete: " + "; ".join(dict.fromkeys(failed))
         return None
+
+    def _write_flight_record(self):
+        from hil.flight_record import write_flight_record
+
+        sm = self.state
+        try:
+            self.flight_record = write_flight_record(
+                self.names["ring"], self.config.flight_record_path, self.config.flight_record_s,
+                sm.fault_reason, sm.fault_tick)
+        except OSError as exc:  # the run is already stopped: report, do not raise
+            self.flight_record = {"error": f"{type(exc).__name__}: {exc}"}
 
     def close(self, unlink: bool = False):
         """Release the rig and this process's mappings; `unlink` removes the segments too."""
@@ -483,3 +533,17 @@ class Loop:
             self.table.unlink()
         self.table.close()
 
+
+def _servo_off_each(io) -> list[str]:
+    """Servo off on every drive of a drivers.rig_io.RigIO, each on its own; what failed."""
+    rig = getattr(io, "rig", None)
+    failed = []
+    for j in getattr(rig, "joints", ()):
+        chain = getattr(io, "cia402", None) if j.drive == "cia402" else getattr(io, "chain", None)
+        if chain is None:
+            continue
+        try:
+            chain.servo(j.axis, False)
+        except Exception as exc:  # a drive in fault has no torque either
+            failed.append(f"{type(exc).__name__}: {exc}")
+    return failed

@@ -78,6 +78,11 @@ class LoopProcess:
 
     def start(self) -> "LoopProcess":
         import multiprocessing as mp
+        import os
+
+        # The child faults with parent_lost once this process is gone.
+        if self.spec.config.get("parent_pid") is None:
+            self.spec.config["parent_pid"] = os.getpid()
 
         self.process = mp.get_context("spawn").Process(target=_entry, args=(asdict(self.spec),),
                                                        name="hil-loop")

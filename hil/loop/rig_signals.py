@@ -1,4 +1,4 @@
-"""The rig's measurement and command as symbols, and the loop's generic checks on them.
+"""The rig's measurement and command as symbols (the checks on them: hil.safety.RigChecks).
 
 Works with any measurement object that has the attributes of drivers.rig_io.Measurement it
 finds (q, accel, drive_alarm, enabled, seq, lost_frames); a missing one is simply not published.
@@ -6,16 +6,11 @@ finds (q, accel, drive_alarm, enabled, seq, lost_frames); a missing one is simpl
 
 import numpy as np
 
-from hil.loop.symbols import ARM_PREFIXES, SymbolTable, arm_axis_names, arm_joint_names
+from hil.loop.symbols import SymbolTable, arm_axis_names, arm_joint_names
 
 
 class RigSignals:
-    """Registers `left.q1 ... right.tau2`, `rig.*`; copies a measurement in, checks it."""
-
-    def __init__(self, max_lost_frames_in_row: int | None = 20):
-        self.max_lost_in_row = max_lost_frames_in_row
-        self._lost_in_row = 0
-        self._last_lost = None
+    """Registers `left.q1 ... right.tau2`, `rig.*`; copies a measurement in."""
 
     def register(self, table: SymbolTable):
         self._slots = {
@@ -54,31 +49,6 @@ class RigSignals:
             v[self._i_enabled] = np.count_nonzero(en)
         v[self._i_seq] = getattr(m, "seq", 0)
         v[self._i_lost] = getattr(m, "lost_frames", 0)
-
-    def check(self, m) -> str | None:
-        """Why this measurement must stop the run (None: it need not): a drive alarm, an arm's
-        enable input off (e-stop), N frames lost in a row, a non-finite angle."""
-        alarm = getattr(m, "drive_alarm", None)
-        if alarm is not None and alarm.any():
-            joints = [f"{ARM_PREFIXES[a]} joint {j + 1}" for a, j in np.argwhere(alarm)]
-            return f"drive alarm on {', '.join(joints)}"
-        en = getattr(m, "enabled", None)
-        if en is not None and not en.all():
-            arms = [ARM_PREFIXES[a] for a in np.flatnonzero(~np.asarray(en, dtype=bool))]
-            return f"enable input off (e-stop) on {', '.join(arms)}"
-        lost = getattr(m, "lost_frames", None)
-        if lost is not None and self.max_lost_in_row:
-            if self._last_lost is not None and lost > self._last_lost:
-                self._lost_in_row += lost - self._last_lost
-            else:
-                self._lost_in_row = 0
-            self._last_lost = lost
-            if self._lost_in_row >= self.max_lost_in_row:
-                return f"{self._lost_in_row} frames from the I/O board lost in a row"
-        q = getattr(m, "q", None)
-        if q is not None and not np.isfinite(q).all():
-            return "joint angle is not finite"
-        return None
 
     def publish_tau(self, tau):
         np.copyto(self.tau, tau)

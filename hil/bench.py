@@ -1,0 +1,572 @@
+"""`hil bench [--json] [--quick]`: the performance figures of issue 8, measured in one run.
+
+* compute per tick (both arms) of the joint PD, the two- and three-part impedance, and the
+  full stack: all four estimators (`EstimatorBank`), the inter-arm impedance (5.2), the
+  three-part impedance and the perturbation observer with its predictor;
+* the free loop (`hil.loop.Loop`, paced, full stack) against the stand-in process (`hil sim`)
+  at 1 kHz: lateness p50 / p99 / p99.9 / max and overruns, in windows that alternate with
+  windows of Debian's `cyclictest` at the same period and priority, so that the machine's
+  noise lands on both; the ratio of the two p99s;
+* the highest loop rate (1, 2, 4 ... kHz, short windows, a `hil sim` at the same period)
+  with under 0.1 % missed ticks (late or overrun);
+* the lockstep simulation speed of the full stack with the plant at its default rate, as a
+  multiple of real time, through the loop as `run_setup` runs it and bare (read, step,
+  write), with where a lockstep tick's time goes.
+
+Medians and tails only; the loop's lateness is judged against cyclictest's in the same run.
+The machine (cores, load average, real-time privileges granted) is part of the report,
+because other work on this 2-core VM moves every figure. A benchmark, not a test: it asserts
+nothing. `--quick` shortens every window (smoke test, CI). docs/bench.md has the details.
+"""
+
+import argparse
+import datetime
+import gc
+import json
+import os
+import platform
+import sys
+import time
+
+import numba
+import numpy as np
+from numba import njit
+
+from drivers.rig import RigDescription
+from hil import cyclictest
+from hil.acceleration import SecondDifference
+from hil.control.coordination import inter_arm_force
+from hil.control.impedance import (
+    ThreePartImpedance,
+    TwoPartImpedance,
+    three_part_kernel,
+    two_part_kernel,
+)
+from hil.control.observer import PerturbationObserver
+from hil.control.pd import JointPD
+from hil.estimation.estimators import EstimatorBank
+from hil.kinematics import fk, jacobian, rig_kinematics
+from hil.loop.core import Loop, LoopConfig, LoopParts, Status
+from hil.loop.ring import FLAG_LATE, FLAG_OVERRUN, RingReader
+from hil.loop.timing import RealtimeRequest
+from hil.model import controller_model
+
+PERIOD_S = 1e-3
+PRIORITY = 50  # SCHED_FIFO priority of the loop and of cyclictest alike
+MISSED_LIMIT = 1e-3  # a rate is sustained with fewer missed ticks than this share
+RATES_HZ = (1000, 2000, 4000, 8000, 16000)
+# Impedance of the full stack (wn = 8 rad/s, critically damped) and of the inter-arm
+# coupling; the targets circle 2 cm around where the arms start, at 0.5 Hz.
+M_KG, K_N_PER_M, B_N_S_PER_M = 20.0, 1280.0, 320.0
+COUPLING = (50.0, 5.0)  # k_p N/m, b_p N s/m; rest length: the distance at the start
+CIRCLE_M, CIRCLE_HZ = 0.02, 0.5
+
+
+def log(msg: str):
+    print(f"hil bench: {msg}", file=sys.stderr, flush=True)
+
+
+def summary(samples) -> dict:
+    """p50 / p99 / p99.9 / max and the count of a sample (us)."""
+    return cyclictest.summary(np.asarray(samples, dtype=np.float64))
+
+
+# -- the configurations ------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def tick_inputs(kin, q, qd, centre, phase, rest_length, x_d, f_v):
+    """This tick's targets x_d (m: a circle of CIRCLE_M round each arm's start `centre`, at
+    `phase` rad) and the virtual impedance between the end-effectors (5.2,
+    hil.control.coordination) from the measured angles and estimated velocities: f_v[0]
+    acts on the Left end-effector, f_v[1] = -f_v[0] on the Right (N)."""
+    xl, yl = fk(kin[0], q[0, 0], q[0, 1])
+    xr, yr = fk(kin[1], q[1, 0], q[1, 1])
+    l11, l12, l21, l22 = jacobian(kin[0], q[0, 0], q[0, 1])
+    r11, r12, r21, r22 = jacobian(kin[1], q[1, 0], q[1, 1])
+    fx, fy = inter_arm_force(xl, yl, xr, yr, l11 * qd[0, 0] + l12 * qd[0, 1],
+                             l21 * qd[0, 0] + l22 * qd[0, 1], r11 * qd[1, 0] + r12 * qd[1, 1],
+                             r21 * qd[1, 0] + r22 * qd[1, 1], COUPLING[0], COUPLING[1],
+                             rest_length)
+    f_v[0, 0], f_v[0, 1], f_v[1, 0], f_v[1, 1] = fx, fy, -fx, -fy
+    for a in range(2):
+        x_d[a, 0] = centre[a, 0] + CIRCLE_M * (np.cos(phase) - 1.0)
+        x_d[a, 1] = centre[a, 1] + CIRCLE_M * np.sin(phase)
+
+
+class FullStack:
+    """The full control stack for both arms as a loop controller (`step(tick, m)`).
+
+    Per tick: the four estimators (`EstimatorBank`, EKF-D feeding the observer), the
+    backward-difference velocity, the inter-arm impedance, the three-part impedance
+    (5.1.3) and the perturbation observer with the Adams-Moulton predictor (5.3, 5.4).
+    Built from the library's blocks, as hil.setup_controller composes them for a setup.
+    """
+
+    def __init__(self, period_s: float = PERIOD_S, clock: np.ndarray | None = None):
+        self.period_s = period_s
+        self.kin_arms = rig_kinematics()
+        models = [controller_model("physical")] * 2
+        self.kin = np.stack([k.vector() for k in self.kin_arms])
+        self.bank = EstimatorBank(period_s)
+        self.velocity = SecondDifference(period_s)
+        self.impedance = ThreePartImpedance(self.kin_arms, models, M_KG, K_N_PER_M,
+                                            B_N_S_PER_M)
+        self.observer = PerturbationObserver(models, self.impedance.comp, period_s, 1.0, 20.0,
+                                             predictor=True, lag=1.0)
+        self.f_v = np.zeros((2, 2))
+        self.tau_applied = np.zeros((2, 2))  # the torque of the last tick (the bank's input)
+        self.x_d = np.zeros((2, 2))
+        self.centre = None
+        self.rest_length = 0.0
+        # With `clock` (int64), step k writes perf_counter_ns into clock[k]: the loop's own
+        # tick times, without its set-up.
+        self.clock = clock
+        self.steps = 0
+
+    def _start(self, q):
+        self.centre = np.array([k.fk(q[a]) for a, k in enumerate(self.kin_arms)])
+        self.rest_length = float(np.linalg.norm(self.centre[1] - self.centre[0]))
+
+    def compute(self, tick: int, q, accel) -> np.ndarray:
+        """Torques (N m, [arm, joint]) for this tick's measured angles and accelerations."""
+        if self.centre is None:
+            self._start(q)
+        self.bank.step(q, accel, self.tau_applied)
+        self.velocity.update(q)
+        qd = self.velocity.qd
+        tick_inputs(self.kin, q, qd, self.centre, 2.0 * np.pi * CIRCLE_HZ * tick * self.period_s,
+                    self.rest_length, self.x_d, self.f_v)
+        tau = self.impedance.update(q, qd, self.x_d, None, None, self.f_v)
+        np.add(tau, self.observer.update(q, self.bank.qdd, self.impedance.qdd_c),
+               out=self.tau_applied)  # what the loop writes, the bank's input next tick
+        return self.tau_applied
+
+    def step(self, tick: int, m):
+        if self.clock is not None and self.steps < self.clock.shape[0]:
+            self.clock[self.steps] = time.perf_counter_ns()
+        self.steps += 1
+        return self.compute(tick, m.q, m.accel), Status.OK
+
+    def warmup(self, m):
+        """Exercise every compiled path on a throw-away copy (no state kept)."""
+        spare = FullStack(self.period_s)
+        for k in range(3):
+            spare.step(k, m)
+
+
+def states(n, seed=0):
+    """Random joint states (q, qd, qdd), [tick, arm, joint], around the home pose."""
+    rng = np.random.default_rng(seed)
+    q = np.array([[1.9, -1.6], [1.24, 1.6]]) + rng.uniform(-0.4, 0.4, (n, 2, 2))
+    return q, rng.uniform(-3, 3, (n, 2, 2)), rng.uniform(-50, 50, (n, 2, 2))
+
+
+def smooth_inputs(n, period_s):
+    """Smooth joint motion with accelerometer readings and torques, [tick, arm, ...]."""
+    t = np.arange(n) * period_s
+    q = np.zeros((n, 2, 2))
+    for a, (b1, b2) in enumerate(((0.9, 1.6), (2.2, -1.6))):
+        q[:, a, 0] = b1 + 0.2 * np.sin(2 * np.pi * 0.7 * t)
+        q[:, a, 1] = b2 + 0.3 * np.sin(2 * np.pi * 1.1 * t + 0.5)
+    accel = np.zeros((n, 2, 2))
+    accel[:, :, 0] = 0.5 * np.sin(2 * np.pi * 0.9 * t)[:, None]
+    accel[:, :, 1] = 0.8 * np.cos(2 * np.pi * 0.7 * t)[:, None]
+    tau = np.zeros((n, 2, 2))
+    tau[:, :, 0] = 5.0 * np.sin(2 * np.pi * 0.7 * t)[:, None]
+    tau[:, :, 1] = 1.0 * np.sin(2 * np.pi * 1.1 * t)[:, None]
+    return q, accel, tau
+
+
+def time_calls(fn, n) -> np.ndarray:
+    """Per-call times (us) of fn(k) for k in range(n), after a warm-up, collector off."""
+    return time_interleaved({"": fn}, n)[""]
+
+
+def time_interleaved(fns: dict, n: int, block: int = 500) -> dict:
+    """Per-call times (us) of each fn(k), k in range(n), after a warm-up, collector off.
+
+    The functions take turns in blocks of `block` calls: the machine's load and clock changes
+    hit them alike, and within a block each runs with its own data in the caches, as a loop
+    running that one configuration would."""
+    for k in range(min(n, 1000)):
+        for fn in fns.values():
+            fn(k)
+    out = {name: np.empty(n) for name in fns}
+    clock = time.perf_counter_ns
+    gc.disable()
+    try:
+        for start in range(0, n, block):
+            for name, fn in fns.items():
+                times = out[name]
+                for k in range(start, min(n, start + block)):
+                    t0 = clock()
+                    fn(k)
+                    times[k] = clock() - t0
+    finally:
+        gc.enable()
+    return {name: t / 1e3 for name, t in out.items()}
+
+
+@njit(cache=True)
+def _kernel_loop(kernel, reps, kin, coef, comp, Minv, K, B, q, qd, x_d, z, tau, qdd_c, x, xd):
+    n = q.shape[0]
+    for r in range(reps):
+        kernel(kin, coef, comp, Minv, K, B, q[r % n], qd[r % n], x_d, z, z, z, tau, qdd_c, x, xd)
+
+
+def kernel_times(pairs, q, qd, x_d, reps=500_000, rounds=7) -> list[float]:
+    """Best-of-rounds mean time (us) of one evaluation (both arms) of each (controller,
+    kernel) inside a compiled loop: the arithmetic alone. The kernels take turns so that
+    load on the machine hits them alike."""
+    z = np.zeros((2, 2))
+    args = [(c.kin, c.coef, c.comp, c.Minv, c.K, c.B, q, qd, x_d, z, c.tau, c.qdd_c, c.x, c.xd)
+            for c, _ in pairs]
+    best = [np.inf] * len(pairs)
+    for _ in range(rounds):
+        for i, (_, kernel) in enumerate(pairs):
+            _kernel_loop(kernel, 10, *args[i])
+            t0 = time.perf_counter_ns()
+            _kernel_loop(kernel, reps, *args[i])
+            best[i] = min(best[i], (time.perf_counter_ns() - t0) / reps / 1e3)
+    return best
+
+
+def measure_compute(n: int) -> dict:
+    """compute_us per configuration, the full stack's parts, and the two-part / three-part
+    ratios (per tick as the loop pays it, and the compiled arithmetic alone)."""
+    kin = rig_kinematics()
+    models = [controller_model("physical")] * 2
+    q, qd, qdd = states(n)
+    x_d = np.array([[-0.30, 0.12], [0.30, 0.12]])
+    pd = JointPD.design(np.array([[0.85, 0.088]] * 2), 0.9, 0.25)
+    two = TwoPartImpedance(kin, models, M_KG, K_N_PER_M, B_N_S_PER_M)
+    three = ThreePartImpedance(kin, models, M_KG, K_N_PER_M, B_N_S_PER_M)
+    stack = FullStack()
+    sq, sa, st = smooth_inputs(n, PERIOD_S)
+    part = FullStack()
+    part.compute(0, sq[0], sa[0])
+    configs = {
+        "pd": lambda k: pd.torque(q[k], qd[k], q[0]),
+        "two_part": lambda k: two.update(q[k], qd[k], x_d),
+        "three_part": lambda k: three.update(q[k], qd[k], x_d),
+        "full_stack": lambda k: stack.compute(k, sq[k], sa[k]),
+        "full_stack.estimators": lambda k: part.bank.step(sq[k], sa[k], st[k]),
+        "full_stack.targets_coupling": lambda k: tick_inputs(part.kin, sq[k], qd[k],
+                                                             part.centre, 0.1 * k, 0.24,
+                                                             part.x_d, part.f_v),
+        "full_stack.observer_predictor": lambda k: part.observer.update(sq[k], qdd[k],
+                                                                        three.qdd_c),
+        "timer_floor": lambda k: None,
+    }
+    out = {name: summary(t) for name, t in time_interleaved(configs, n).items()}
+    k2, k3 = kernel_times([(two, two_part_kernel), (three, three_part_kernel)], q, qd, x_d,
+                          reps=max(10_000, 25 * n))
+    return {"compute_us": out,
+            "two_part_over_three_part": out["two_part"]["p50"] / out["three_part"]["p50"],
+            "two_part_over_three_part_kernels": float(k2 / k3),
+            "kernel_ns": {"two_part": float(k2 * 1e3), "three_part": float(k3 * 1e3)}}
+
+
+# -- the free loop against the stand-in process ---------------------------------------------
+def realtime_probe() -> dict:
+    """What this process is granted of SCHED_FIFO at PRIORITY (asked for, then undone)."""
+    from hil.loop.timing import Realtime
+
+    rt = Realtime(RealtimeRequest(priority=PRIORITY))
+    try:
+        return rt.apply().to_dict()
+    finally:
+        rt.restore()
+
+
+def free_loop_window(io, seconds: float, period_s: float, realtime) -> dict:
+    """One paced run of the full stack on `io` (the loop configures it first); per-tick
+    lateness and compute (us) and the late / overrun counts, from the loop's own trace."""
+    ticks = max(1, round(seconds / period_s))
+    config = LoopConfig(period_s=period_s, paced=True, duration_s=ticks * period_s,
+                        ring_capacity=ticks + 64, capture_rows=2, realtime=realtime)
+    loop = Loop(LoopParts(io, FullStack(period_s)), config)
+    try:
+        result = loop.run()
+        reader = RingReader(loop.names["ring"])
+        try:
+            records, columns = reader.read().records, reader.columns
+        finally:
+            reader.close()
+    finally:
+        loop.close(unlink=True)
+    flags = records[:, columns.index("flags")].astype(np.int64)
+    return {"state": result.state, "fault": result.fault_reason, "ticks": len(records),
+            "lateness": records[:, columns.index("lateness_us")],
+            "compute": records[:, columns.index("compute_us")],
+            "late": int(np.count_nonzero(flags & FLAG_LATE)),
+            "overruns": int(np.count_nonzero(flags & FLAG_OVERRUN)),
+            "missed": int(np.count_nonzero(flags & (FLAG_LATE | FLAG_OVERRUN)))}
+
+
+def open_sim(period_s: float, realtime):
+    """A `hil sim` child at `period_s` and the drivers connected to it. With `realtime` the
+    child runs at the loop's SCHED_FIFO priority as well: it stands for the rig's own
+    hardware, which does not wait for the host's CPU (it sleeps in select between ticks, so
+    this costs the machine nothing)."""
+    from drivers.connect import open_rig_io
+    from hil.sim import SimProcess
+
+    sim = SimProcess(["--period", f"{period_s:.9g}"])
+    try:
+        if realtime is not None:
+            os.sched_setscheduler(sim.proc.pid, os.SCHED_FIFO, os.sched_param(PRIORITY))
+        rig = RigDescription.from_dict(sim.connection["rig"])
+        return sim, open_rig_io(rig, sim.connection)
+    except BaseException:
+        sim.stop()
+        raise
+
+
+def lateness_windows(windows: int, seconds: float, realtime, with_cyclictest: bool) -> dict:
+    """Loop windows and cyclictest windows at 1 kHz, alternating, against one `hil sim`."""
+    sim, io = open_sim(PERIOD_S, realtime)
+    lateness, compute, rows, floor = [], [], [], []
+    late = overruns = 0
+    try:
+        for w in range(windows):
+            r = free_loop_window(io, seconds, PERIOD_S, realtime)
+            lateness.append(r["lateness"])
+            compute.append(r["compute"])
+            late += r["late"]
+            overruns += r["overruns"]
+            rows.append({"kind": "loop", "window": w, "state": r["state"], "fault": r["fault"],
+                         **_p(summary(r["lateness"]))})
+            log(f"loop window {w + 1}/{windows}: {r['ticks']} ticks, lateness p99 "
+                f"{rows[-1]['p99']:.1f} us, {r['overruns']} overruns, {r['state']}")
+            if with_cyclictest:
+                samples = cyclictest.run(PERIOD_S, seconds,
+                                         PRIORITY if realtime is not None else None)
+                floor.append(samples)
+                rows.append({"kind": "cyclictest", "window": w, **_p(summary(samples))})
+                log(f"cyclictest window {w + 1}/{windows}: p99 {rows[-1]['p99']:.1f} us")
+    finally:
+        io.close()
+        sim.stop()
+    out = {"lateness_us": _p(summary(np.concatenate(lateness))),
+           "loop_compute_us": _p(summary(np.concatenate(compute))),
+           "late_ticks": late, "overruns": overruns, "windows": rows,
+           "cyclictest_us": _p(summary(np.concatenate(floor))) if floor else None}
+    if floor:
+        out["lateness_p99_over_cyclictest_p99"] = (out["lateness_us"]["p99"]
+                                                   / max(out["cyclictest_us"]["p99"], 1.0))
+    return out
+
+
+def _p(s: dict) -> dict:
+    """A summary with its tails rounded to 0.1 us (the clocks' useful resolution here)."""
+    return {k: (round(v, 1) if isinstance(v, float) else v) for k, v in s.items()}
+
+
+def max_rate(seconds: float, realtime) -> dict:
+    """Step the loop rate up (RATES_HZ) until it misses MISSED_LIMIT of its ticks or more.
+
+    A rate that fails is tried once more: one stall of the VM (it loses the CPU for up to
+    ~25 ms) can sink a short window, while a rate the loop cannot hold fails both."""
+    rows, best = [], None
+    for rate in RATES_HZ:
+        for attempt in (1, 2):
+            row = rate_window(rate, seconds, realtime)
+            row["attempt"] = attempt
+            rows.append(row)
+            log(f"{rate} Hz, window {attempt}: {row['missed']} of {row['ticks']} ticks missed "
+                f"({row['missed_share']:.2%}), {row['state']}")
+            if row["sustained"]:
+                break
+        if not row["sustained"]:
+            break
+        best = rate
+    return {"max_rate_hz": best, "rates": rows}
+
+
+def rate_window(rate: int, seconds: float, realtime) -> dict:
+    period = 1.0 / rate
+    sim, io = open_sim(period, realtime)
+    try:
+        r = free_loop_window(io, seconds, period, realtime)
+    finally:
+        io.close()
+        sim.stop()
+    share = r["missed"] / max(1, r["ticks"])
+    return {"rate_hz": rate, "ticks": r["ticks"], "late": r["late"], "overruns": r["overruns"],
+            "missed": r["missed"], "missed_share": share, "state": r["state"],
+            "sustained": share < MISSED_LIMIT and r["state"] == "done",
+            "lateness_p99_us": round(float(np.percentile(r["lateness"], 99)), 1),
+            "compute_p99_us": round(float(np.percentile(r["compute"], 99)), 1)}
+
+
+# -- lockstep ------------------------------------------------------------------------------------
+def lockstep(ticks: int) -> dict:
+    """Simulation speed of the full stack in lockstep (plant at its default rate) through the
+    loop, unpaced as `run_setup` runs it, and bare (read, compute, write); where a tick's time
+    goes (us). The speeds are from the mean tick, as a run's length is; the medians beside
+    them show how much of that the machine's load took."""
+    from hil.standin import open_lockstep
+
+    rig = RigDescription()
+    io, _ = open_lockstep(rig, period_s=PERIOD_S)
+    looped = FullStack(clock=np.zeros(ticks, dtype=np.int64))
+    loop = Loop(LoopParts(io, looped, close=io.close),
+                LoopConfig(period_s=PERIOD_S, paced=False, duration_s=ticks * PERIOD_S,
+                           ring_capacity=ticks + 64, capture_rows=2))
+    try:
+        result = loop.run()
+    finally:
+        loop.close(unlink=True)
+    loop_ticks = np.diff(looped.clock[:looped.steps]) * 1e-3
+    io, standin = open_lockstep(rig, period_s=PERIOD_S)
+    io.configure()
+    io.start()
+    io.calibrate_accelerometers()
+    io.enable()
+    stack = FullStack()
+    stack.warmup(io.read())
+    stamps, t_ctrl, t_write = (np.zeros(ticks + 1, dtype=np.int64), np.empty(ticks),
+                               np.empty(ticks))
+    clock = time.perf_counter_ns
+    gc.disable()
+    try:
+        for k in range(ticks):
+            stamps[k] = t0 = clock()
+            m = io.read()
+            tau = stack.compute(k, m.q, m.accel)
+            t1 = clock()
+            io.write(tau)
+            t_ctrl[k], t_write[k] = t1 - t0, clock() - t1
+        stamps[ticks] = clock()
+    finally:
+        gc.enable()
+    bare_ticks = np.diff(stamps) * 1e-3
+    n = min(ticks, 5000)
+    plant = time_calls(lambda k: standin.plant.advance(standin.plant.tau, PERIOD_S), n)
+    board = time_calls(lambda k: standin.exchange(standin.dac), n)
+    io.close()
+    b = {"plant_advance": np.median(plant), "standin_exchange": np.median(board),
+         "rig_io_write": np.median(t_write) * 1e-3, "full_stack": np.median(t_ctrl) * 1e-3,
+         "bare_tick": np.median(bare_ticks), "loop_tick": np.median(loop_ticks),
+         "bare_tick_mean": bare_ticks.mean(), "loop_tick_mean": loop_ticks.mean()}
+    b["loop_overhead"] = b["loop_tick"] - b["bare_tick"]
+    return {"sim_speed_x": float(PERIOD_S * 1e6 / b["loop_tick_mean"]),
+            "sim_speed_bare_x": float(PERIOD_S * 1e6 / b["bare_tick_mean"]), "sim_ticks": ticks,
+            "sim_loop_state": result.state,
+            "sim_breakdown_us": {k: round(float(v), 2) for k, v in b.items()}}
+
+
+# -- the report ---------------------------------------------------------------------------------
+def machine() -> dict:
+    return {"nproc": os.cpu_count(), "load_avg": [round(v, 2) for v in os.getloadavg()],
+            "python": platform.python_version(), "numpy": np.__version__,
+            "numba": numba.__version__, "kernel": platform.release()}
+
+
+def targets(r: dict) -> dict:
+    """The issue's targets, each with the figure it is judged on and whether it is met."""
+    full = r["compute_us"]["full_stack"]["p99"]
+    out = {"full_stack_p99_us": {"limit": 25.0, "value": full, "met": full <= 25.0},
+           "sim_speed_x": {"limit": 50.0, "value": r["sim_speed_x"],
+                           "met": r["sim_speed_x"] >= 50.0}}
+    ratio = r.get("lateness_p99_over_cyclictest_p99")
+    out["lateness_p99_over_cyclictest_p99"] = {"limit": 1.2, "value": ratio,
+                                               "met": None if ratio is None else ratio <= 1.2}
+    return out
+
+
+def table(r: dict) -> str:
+    m = r["machine"]
+    lines = [f"hil bench {r['date']}{' (quick)' if r['quick'] else ''}: {m['nproc']} cores, "
+             f"load {m['load_avg']} at start, {r['machine_end']['load_avg']} at end; "
+             f"python {m['python']}, numpy {m['numpy']}, numba {m['numba']}",
+             f"real-time: granted {', '.join(r['realtime']['granted']) or 'nothing'}"
+             + (f"; refused {'; '.join(r['realtime']['refused'])}" if r["realtime"]["refused"]
+                else "")
+             + (f" (loop, cyclictest and hil sim at SCHED_FIFO {r['priority']})"
+                if r["priority"] else " (loop, cyclictest and hil sim at normal priority)"),
+             "",
+             f"compute per tick, both arms (us){'':14}{'p50':>8}{'p99':>8}{'max':>9}"]
+    for name, s in r["compute_us"].items():
+        lines.append(f"  {name:<42}{s['p50']:>8.2f}{s['p99']:>8.2f}{s['max']:>9.1f}")
+    lines.append(f"  two-part / three-part: {r['two_part_over_three_part']:.2f} per tick, "
+                 f"{r['two_part_over_three_part_kernels']:.2f} compiled arithmetic alone")
+    lines += ["", f"free loop at 1 kHz against hil sim, full stack ({r['loop_seconds']:g} s "
+              f"in windows alternating with cyclictest)"]
+    for name, key in (("loop lateness", "lateness_us"), ("cyclictest", "cyclictest_us"),
+                      ("loop compute", "loop_compute_us")):
+        s = r.get(key)
+        if s is None:
+            lines.append(f"  {name:<16}not measured: cyclictest not found (apt-get install "
+                         f"rt-tests; tests/run.sh installs it)")
+            continue
+        lines.append(f"  {name:<16}p50 {s['p50']:7.1f}  p99 {s['p99']:7.1f}  p99.9 "
+                     f"{s['p99_9']:8.1f}  max {s['max']:8.1f} us  ({s['n']} samples)")
+    lines.append(f"  late ticks {r['late_ticks']}, overruns {r['overruns']}")
+    lines += ["", f"highest rate with < {MISSED_LIMIT:.1%} missed ticks: "
+              f"{r['max_rate_hz'] or 'none'} Hz"]
+    for row in r["rates"]:
+        lines.append(f"  {row['rate_hz']:>6} Hz ({row['attempt']}): {row['ticks']:>6} ticks, "
+                     f"{row['late']} late, {row['overruns']} overruns "
+                     f"({row['missed_share']:.2%}), lateness p99 {row['lateness_p99_us']} us, "
+                     f"compute p99 {row['compute_p99_us']} us")
+    b = r["sim_breakdown_us"]
+    lines += ["", f"lockstep, full stack, plant at 10 kHz: {r['sim_speed_x']:.1f} x real time "
+              f"through the loop, {r['sim_speed_bare_x']:.1f} x bare ({r['sim_ticks']} ticks)",
+              "  per tick (us; medians unless _mean): "
+              + ", ".join(f"{k} {v:.1f}" for k, v in b.items()),
+              "", "targets:"]
+    for name, t in r["targets"].items():
+        met = {True: "met", False: "NOT met", None: "not measured"}[t["met"]]
+        value = "-" if t["value"] is None else f"{t['value']:.2f}"
+        lines.append(f"  {name:<36}{value:>8} (limit {t['limit']:g}): {met}")
+    return "\n".join(lines)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hil bench", description=__doc__.splitlines()[0])
+    p.add_argument("--json", action="store_true",
+                   help="print exactly one JSON line on stdout (logs go to stderr)")
+    p.add_argument("--quick", action="store_true",
+                   help="short windows everywhere (a smoke test; the figures are rough)")
+    return p
+
+
+def run(quick: bool = False) -> dict:
+    """Every measurement of `hil bench`, in one run; the report as a dict."""
+    r = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+         "quick": quick, "machine": machine(), "realtime": realtime_probe(),
+         "cyclictest": cyclictest.available()}
+    rt = RealtimeRequest(priority=PRIORITY) if r["realtime"]["granted"] else None
+    # The loop, cyclictest and the stand-in process all at SCHED_FIFO PRIORITY, or none.
+    r["priority"] = PRIORITY if rt is not None else None
+    windows, seconds = (2, 1.0) if quick else (6, 10.0)
+    log("compute per tick")
+    r.update(measure_compute(2000 if quick else 50_000))
+    log("lockstep speed")
+    r.update(lockstep(2000 if quick else 30_000))
+    if not r["cyclictest"]:
+        log("cyclictest not found: apt-get install rt-tests (tests/run.sh installs it); "
+            "the loop's lateness is reported without its floor")
+    log(f"free loop: {windows} windows of {seconds:g} s, alternating with cyclictest")
+    r["loop_seconds"] = windows * seconds
+    r.update(lateness_windows(windows, seconds, rt, r["cyclictest"]))
+    log("highest rate")
+    r.update(max_rate(0.5 if quick else 5.0, rt))
+    r["machine_end"] = machine()
+    r["targets"] = targets(r)
+    return r
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    r = run(args.quick)
+    if args.json:
+        print(json.dumps(r, allow_nan=False), flush=True)
+    else:
+        print(table(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""`hil bench`: the report has every figure with a sane structure. Nothing here judges speed
+(STYLE.md: the benchmark keeps performance honest, not a timing assertion)."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.rig import RigDescription
+from hil import bench, cyclictest
+from hil.standin import open_lockstep
+
+ROOT = Path(__file__).resolve().parents[1]
+TAILS = ("p50", "p99", "max")
+
+
+def assert_tails(s: dict, name: str, keys=TAILS):
+    values = [s[k] for k in keys]
+    assert all(isinstance(v, float) and math.isfinite(v) for v in values), (name, s)
+    assert values == sorted(values), f"{name}: {s} is not p50 <= p99 <= max"
+    assert s["n"] > 0, name
+
+
+@pytest.fixture(scope="module")
+def report():
+    out = subprocess.run([sys.executable, "-m", "hil.bench", "--quick", "--json"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=900, check=True)
+    lines = out.stdout.splitlines()
+    assert len(lines) == 1, f"stdout must be one JSON line, got {len(lines)}: {out.stdout!r}"
+    return json.loads(lines[0])
+
+
+@pytest.mark.slow
+def test_quick_json_report_has_every_figure_with_a_sane_structure(report):
+    r = report
+    for config in ("pd", "two_part", "three_part", "full_stack"):
+        assert_tails(r["compute_us"][config], config)
+    for name, s in r["compute_us"].items():
+        assert_tails(s, name)
+    assert_tails(r["lateness_us"], "lateness_us", ("p50", "p99", "p99_9", "max"))
+    assert isinstance(r["overruns"], int) and r["overruns"] >= 0
+    assert r["max_rate_hz"] is None or r["max_rate_hz"] in bench.RATES_HZ
+    assert r["rates"] and r["rates"][0]["rate_hz"] == bench.RATES_HZ[0]
+    for row in r["rates"]:
+        assert 0.0 <= row["missed_share"] <= 1.0
+    assert r["sim_speed_x"] > 0 and r["sim_speed_bare_x"] > 0
+    assert all(v > 0 for k, v in r["sim_breakdown_us"].items() if k != "loop_overhead")
+    assert r["two_part_over_three_part"] > 0 and r["two_part_over_three_part_kernels"] > 0
+    if cyclictest.available():
+        assert_tails(r["cyclictest_us"], "cyclictest_us", ("p50", "p99", "p99_9", "max"))
+        kinds = [w["kind"] for w in r["windows"]]
+        assert kinds == ["loop", "cyclictest"] * (len(kinds) // 2), "windows alternate"
+    else:
+        assert r["cyclictest_us"] is None
+    m = r["machine"]
+    assert m["nproc"] >= 1 and len(m["load_avg"]) == 3
+    assert set(r["realtime"]) == {"granted", "refused"}
+    assert set(r["targets"]) == {"full_stack_p99_us", "sim_speed_x",
+                                 "lateness_p99_over_cyclictest_p99"}
+
+
+@pytest.mark.slow
+def test_the_table_renders_every_section(report):
+    text = bench.table(report)
+    for heading in ("compute per tick", "free loop at 1 kHz", "highest rate", "lockstep",
+                    "targets:"):
+        assert heading in text
+
+
+def test_the_full_stack_closes_the_loop_on_the_lockstep_stand_in():
+    """The benchmarked stack is a working controller: finite torques, and the arms follow
+    their circling targets (4 cm across) to within the lag of a wn = 8 rad/s impedance."""
+    io, standin = open_lockstep(RigDescription())
+    io.configure()
+    io.start()
+    io.calibrate_accelerometers()
+    io.enable()
+    stack = bench.FullStack()
+    err, path = [], []
+    for k in range(1500):
+        m = io.read()
+        tau, _ = stack.step(k, m)
+        assert np.all(np.isfinite(tau))
+        io.write(tau)
+        if k >= 500:
+            x = np.array([standin.plant.ee_position(a) for a in range(2)])
+            err.append(np.abs(x - stack.x_d).max())
+            path.append(x)
+    io.close()
+    assert max(err) < 0.02
+    assert np.ptp(np.array(path), axis=0).min() > 0.02  # it moved: both axes, both arms

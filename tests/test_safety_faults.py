@@ -1,0 +1,330 @@
+"""Every fault the stand-in can inject ends the run safely: faulted with its reason at the
+detection tick, zero torque from that tick on, the drives disabled, and the flight record
+written (and read back here). Lockstep where the stand-in can inject the fault in-process;
+`hil sim` for killing the loop."""
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import hil.standin
+from drivers.bridge import BridgeBoard
+from drivers.rig import RigDescription, thesis_joints
+from firmware_sim.cia402 import ENABLED, FAULT
+from firmware_sim.faults import parse_fault
+from hil.loop import shm
+from hil.loop.core import Loop, LoopConfig, LoopParts
+from hil.loop.joint_pd import JointPdController, PoseHold, design_gains
+from hil.loop.params import ParamGroup
+from hil.loop.recorder import load_trace
+from hil.loop.symbols import arm_joint_names
+from hil.safety import FAULT_REASONS
+from hil.setup import load_setup
+from hil.setup_controller import setup_parts
+from hil.standin import open_lockstep, standin_config
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+TAU = arm_joint_names("tau")
+
+
+@pytest.fixture
+def prefix():
+    p = shm.new_prefix("hilsafe")
+    yield p
+    leaked = shm.unlink_prefix(p)
+    assert not leaked, f"leaked shared memory: {leaked}"
+
+
+class WriteLog:
+    """The rig I/O, keeping every torque written."""
+
+    def __init__(self, io):
+        self.io = io
+        self.writes = []
+
+    def __getattr__(self, name):
+        return getattr(self.io, name)
+
+    def write(self, tau):
+        self.writes.append(np.array(tau, dtype=float))
+        return self.io.write(tau)
+
+
+def can_rig() -> RigDescription:
+    """The thesis rig with the elbows on CiA-402 drives."""
+    joints = [dataclasses.replace(j, drive="cia402", axis=10 + k) if j.joint == 2 else j
+              for k, j in enumerate(thesis_joints())]
+    return RigDescription(joints=tuple(joints))
+
+
+def joint_pd_parts(faults, wire=False, rig=None, seed=1):
+    """The joint PD holding a pose slightly off home (so torque is not zero) on the
+    in-process stand-in with `faults` injected."""
+    rig = rig or RigDescription()
+    cfg = standin_config(rig, seed=seed, faults=tuple(parse_fault(f) for f in faults))
+    io, standin = open_lockstep(rig, cfg, wire=wire)
+    home = np.array([[rig.joint(a, j).zero_offset_rad for j in (1, 2)]
+                     for a in ("left", "right")])
+    pd = design_gains()
+    ctrl = JointPdController(pd, 1e-3, target=home + 0.05, max_error_rad=1.0)
+    return LoopParts(io=WriteLog(io), controller=ctrl, holder=PoseHold(pd, 1e-3),
+                     close=io.close), standin
+
+
+def run(parts, prefix, tmp_path, duration_s=2.0, paced=False, **config):
+    flight = tmp_path / "trace.flight.htr"
+    n_setup = None
+    loop = Loop(parts, LoopConfig(paced=paced, duration_s=duration_s,
+                                  flight_record_path=str(flight), **config), prefix=prefix)
+    try:
+        loop.configure()
+        n_setup = len(parts.io.writes)
+        result = loop.run()
+    finally:
+        loop.close(unlink=True)
+    return result, parts.io.writes[n_setup:], flight
+
+
+def drives_disabled(standin) -> bool:
+    """Servo off on every NSK drive, no CiA-402 drive in operation enabled."""
+    for d in standin.drives.values():
+        on = d.servo_on if hasattr(d, "servo_on") else d.state == ENABLED
+        if on:
+            return False
+    return True
+
+
+def assert_safe_stop(result, writes, flight, reason, standin, stop="zero torque, drives disabled"):
+    """Faulted with `reason` at its tick, zero torque from it on, drives off, flight record
+    with every symbol whose torque columns are zero from the fault tick on."""
+    assert result.state == "faulted", result.fault_reason
+    assert result.fault_reason.startswith(reason + ":"), result.fault_reason
+    k = result.fault_tick
+    assert k is not None and k > 0
+    assert all(np.all(w == 0) for w in writes[k:]), "torque not zero from the fault tick"
+    assert any(np.any(w != 0) for w in writes[:k]), "the controller never pushed"
+    assert result.safe_stop.startswith(stop), result.safe_stop
+    assert drives_disabled(standin)
+    tr = load_trace(str(flight))
+    assert tr.meta["flight"]["reason"] == result.fault_reason
+    assert tr.meta["flight"]["tick"] == k
+    assert tr.ticks[-1] == k
+    names = {s["name"] for s in tr.symbols}
+    assert names and all(n in tr for n in names)
+    tau = np.stack([tr[n] for n in TAU], axis=1)
+    rows = tr.ticks >= k
+    assert np.all(tau[rows] == 0) and np.any(tau[~rows] != 0)
+    assert tr["loop.fault"][-1] == FAULT_REASONS.index(reason) + 1
+    return k
+
+
+@pytest.mark.parametrize("fault, reason, wire", [
+    ("drive-alarm@0.5:left2", "drive_alarm", False),
+    ("estop@0.5:right", "estop", False),
+    ("adc-saturation@0.5:1", "sensor_saturated", False),
+    ("bridge-drop@0.5+0.2:up", "sensor_stale", True),
+    ("bridge-drop@0.5+0.2:down", "sensor_stale", True),
+    ("bridge-corrupt@0.5+0.2:up", "sensor_stale", True),
+])
+def test_an_injected_fault_stops_the_run_safely(prefix, tmp_path, fault, reason, wire):
+    parts, standin = joint_pd_parts([fault], wire=wire)
+    result, writes, flight = run(parts, prefix, tmp_path)
+    k = assert_safe_stop(result, writes, flight, reason, standin)
+    # Fault times are plant time, which includes the 200 calibration ticks of configuring:
+    # 0.5 s is run tick 300; a stale-frame fault trips a few ticks after its start.
+    assert 295 <= k < 400
+
+
+def test_a_lost_can_heartbeat_stops_the_run(prefix, tmp_path):
+    # The host's heartbeat check runs on wall time, the fault on plant time; unpaced
+    # lockstep on CAN is slower than real time here, so plant time lags wall time.
+    parts, standin = joint_pd_parts(["heartbeat-loss@0.5:left2"], rig=can_rig())
+    result, writes, flight = run(parts, prefix, tmp_path, duration_s=3.0)
+    k = assert_safe_stop(result, writes, flight, "can_heartbeat", standin)
+    assert k >= 300  # 0.5 s of plant time minus the configure ticks
+
+
+def test_an_emcy_from_a_cia402_drive_is_a_drive_alarm(prefix, tmp_path):
+    # The injected alarm makes the drive send an EMCY and go to fault: its statusword says so.
+    parts, standin = joint_pd_parts(["drive-alarm@0.5:right2"], rig=can_rig())
+    result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.0)
+    # The drive in fault refuses Shutdown (it is off already): reported, the others go off.
+    assert_safe_stop(result, writes, flight, "drive_alarm", standin,
+                     stop="safe stop incomplete: DriverError: node 13")
+    assert "right joint 2" in result.fault_reason
+    assert standin.drive(1, 1).state == FAULT
+
+
+def test_drive_chain_faults_refuse_the_run_while_configuring(prefix, tmp_path):
+    # The chain is not used in a tick: a garbled or silent line shows when the drives are set
+    # up (and, in a run, when they are disabled; the bridge watchdog covers that case).
+    for kind in ("chain-garbage", "chain-silence"):
+        parts, _ = joint_pd_parts([f"{kind}@0"], wire=True)
+        loop = Loop(parts, LoopConfig(paced=False, duration_s=0.5), prefix=prefix)
+        try:
+            result = loop.run()
+        finally:
+            loop.close(unlink=True)
+        assert result.state == "faulted"
+        assert result.fault_reason.startswith("configuring failed: DriveTimeoutError"), \
+            result.fault_reason
+
+
+def test_an_encoder_glitch_is_a_joint_velocity_fault(prefix, tmp_path, monkeypatch):
+    # A count jump is a velocity no arm can have: the setup's SafetyMonitor faults on it.
+    real = hil.standin.standin_config
+    glitch = (parse_fault("encoder-glitch@2.4+0.01:left1=8000"),)
+    monkeypatch.setattr(hil.standin, "standin_config",
+                        lambda *a, **kw: real(*a, **kw, faults=glitch))
+    parts = setup_parts(load_setup(os.path.join(EXAMPLES, "joint-pd.toml")))
+    standin = parts.io.board._standin
+    parts = LoopParts(WriteLog(parts.io), parts.controller, parts.holder, parts.close)
+    result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.2)
+    assert result.fault_reason.startswith("joint_velocity:"), result.fault_reason
+    k = result.fault_tick
+    assert 600 <= k < 800
+    assert all(np.all(w == 0) for w in writes[k:])
+    tr = load_trace(str(flight))
+    assert tr.ticks[-1] == k
+    assert tr["safety.fault"][-1] == FAULT_REASONS.index("joint_velocity") + 1
+    assert np.all(np.stack([tr[n] for n in TAU], axis=1)[tr.ticks >= k] == 0)
+    assert drives_disabled(standin)
+
+
+def test_nan_in_a_live_gain_is_refused_and_changes_nothing(prefix, tmp_path):
+    parts, _ = joint_pd_parts([])
+    loop = Loop(parts, LoopConfig(paced=False, duration_s=0.2), prefix=prefix)
+    try:
+        loop.configure()
+        before = loop.table.get("pd.left.K1")
+        # Over the command channel a NaN cannot even be sent (strict JSON) ...
+        with pytest.raises(ValueError, match="JSON"):
+            loop.client().send("params", values={"pd.left.K1": math.nan})
+        # ... and the schedule refuses it, in a group, with the reason.
+        group = ParamGroup({"pd.left.B1": 2.0, "pd.left.K1": math.nan})
+        assert "not finite" in loop.params.submit(group, 0)
+        assert loop.table.get("pd.left.K1") == before
+        result = loop.run()
+        assert loop.table.get("pd.left.K1") == before
+    finally:
+        loop.close(unlink=True)
+    assert result.state == "done" and result.param_log == []
+
+
+class NanAt:
+    """The joint PD, whose torque divides by a gain that is zero from tick k on."""
+
+    def __init__(self, inner, k):
+        self.inner, self.k = inner, k
+        self.fault_reason = ""
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def step(self, tick, m):
+        tau, status = self.inner.step(tick, m)
+        gain = np.float64(0.0 if tick >= self.k else 1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return tau * (gain / gain), status
+
+
+def test_nan_made_inside_the_controller_is_caught_the_same_tick(prefix, tmp_path):
+    parts, standin = joint_pd_parts([])
+    parts = LoopParts(parts.io, NanAt(parts.controller, 123), parts.holder, parts.close)
+    result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.0)
+    assert result.fault_tick == 123 and result.fault_reason == "torque is not finite"
+    assert np.all(writes[123] == 0) and np.any(writes[122] != 0)
+    tr = load_trace(str(flight))
+    assert tr.ticks[-1] == 123
+    assert tr["loop.fault"][-1] == FAULT_REASONS.index("nan_in_command") + 1
+    assert drives_disabled(standin)
+
+
+def test_a_lost_parent_faults_the_run(prefix, tmp_path):
+    parts, standin = joint_pd_parts([])
+    not_my_parent = os.getppid() + 100000
+    result, writes, flight = run(parts, prefix, tmp_path, parent_pid=not_my_parent)
+    assert result.fault_tick == 0 and result.fault_reason.startswith("parent_lost:")
+    assert all(np.all(w == 0) for w in writes)
+    assert drives_disabled(standin)
+    assert load_trace(str(flight)).ticks.tolist() == [0]
+
+
+ORPHAN = """
+import sys, time
+from hil.loop.core import LoopConfig
+from hil.loop.process import LoopProcess
+from hil.loop.states import RunState
+if __name__ == "__main__":
+    prefix, result, flight = sys.argv[1:4]
+    loop = LoopProcess("hil.loop.joint_pd:lockstep_demo", {"seed": 2},
+                       LoopConfig(paced=True, duration_s=60.0, flight_record_path=flight),
+                       prefix=prefix, result_path=result).start()
+    loop.wait_state((RunState.RUNNING,), timeout=120)
+    print("running", flush=True)
+    import os
+    os._exit(0)  # the service dies; its loop process lives on
+"""
+
+
+def test_the_loop_faults_with_parent_lost_when_its_parent_dies(prefix, tmp_path):
+    script = tmp_path / "orphan.py"
+    script.write_text(ORPHAN)
+    result, flight = tmp_path / "loop.json", tmp_path / "trace.flight.htr"
+    env = dict(os.environ, PYTHONPATH=os.path.join(os.path.dirname(__file__), ".."))
+    out = subprocess.run([sys.executable, str(script), prefix, str(result), str(flight)],
+                         env=env, capture_output=True, text=True, timeout=180)
+    assert "running" in out.stdout, out.stderr
+    end = time.monotonic() + 60
+    while not result.exists() and time.monotonic() < end:
+        time.sleep(0.05)
+    # The dead parent owned the segments: whoever takes over (here the test) unlinks them.
+    shm.unlink_prefix(prefix + "_")
+    got = json.loads(result.read_text())
+    assert got["state"] == "faulted" and got["fault_reason"].startswith("parent_lost:")
+    assert got["safe_stop"] == "zero torque, drives disabled"
+    tr = load_trace(str(flight))
+    assert tr.ticks[-1] == got["fault_tick"]
+    assert np.all(np.stack([tr[n] for n in TAU], axis=1)[-1] == 0)
+
+
+def test_killing_the_loop_lets_the_bridge_watchdog_zero_the_dacs(prefix, tmp_path):
+    from hil.loop.process import LoopProcess
+    from hil.loop.states import RunState
+    from hil.sim import SimProcess
+
+    with SimProcess(("--seed", "4")) as sim:
+        loop = LoopProcess("hil.loop.joint_pd:free_demo",
+                           {"connection": sim.connection,
+                            "target_offset": [[0.4, 0.0], [-0.4, 0.0]]},
+                           LoopConfig(paced=True, duration_s=60.0), prefix=prefix)
+        try:
+            loop.start()
+            assert loop.wait_state((RunState.RUNNING,), timeout=120) is RunState.RUNNING
+            time.sleep(0.2)  # the arms are moving towards the offset target
+            os.kill(loop.pid, signal.SIGKILL)
+            loop.process.join(10)
+            # The watchdog time (50 ms) plus generous slack for this VM, then listen in as a
+            # new host: the bridge says its watchdog tripped, and the counters stand still.
+            time.sleep(1.5)
+            board = BridgeBoard.open(sim.connection["bridge"]["port"])
+            try:
+                frames = [board.exchange(np.zeros(8, dtype=np.int64)) for _ in range(3)]
+                assert board.last.watchdog_trips >= 1
+                time.sleep(1.0)
+                later = board.exchange(np.zeros(8, dtype=np.int64))
+            finally:
+                board.close()
+            moved = np.abs(later.counters.astype(np.int64)
+                           - frames[-1].counters.astype(np.int64))
+            assert np.all(moved < 200), moved  # at rest (a few counts of settling at most)
+        finally:
+            loop.cleanup()
