@@ -19,6 +19,7 @@ import pytest
 
 from hil.loop.recorder import load_trace, missing_ticks
 from hil.loop.ring import FLAG_LATE
+from hil.safety import SafetyLimits
 from hil.sim import SimProcess
 
 pytestmark = pytest.mark.timeout(300)
@@ -64,8 +65,14 @@ def check_free_run(proc, ticks: int):
     tolerance_us = 0.1 * line["period_s"] * 1e6  # the loop's default: T / 10
     assert np.all(tr["lateness_us"][late] > tolerance_us)
     assert np.all(tr["lateness_us"][~late] <= tolerance_us)
-    # Frames came from the stand-in process: a new bridge frame every tick, the arm moved.
-    assert np.all(np.diff(tr["rig.seq"]) != 0)
+    # Frames came from the stand-in process: the bridge sequence advanced through the run, and
+    # never stood still for as many ticks as the stale-data check allows (a VM stall may make
+    # a reply miss its tick, so an occasional repeat is legitimate), and the arm moved.
+    repeated = np.diff(tr["rig.seq"]) == 0
+    assert np.count_nonzero(~repeated) > len(repeated) // 2
+    longest = max((len(r) for r in "".join("1" if x else "0" for x in repeated).split("0")),
+                  default=0)
+    assert longest < SafetyLimits().max_lost_frames
     q = np.stack([tr[n] for n in ("left.q1", "left.q2", "right.q1", "right.q2")], axis=1)
     assert np.all(np.isfinite(q)) and np.abs(q[-1] - q[0]).max() > 0.02
     assert "true.left.x" not in tr  # no ground truth from a stand-in in another process
