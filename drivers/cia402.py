@@ -81,7 +81,7 @@ class Cia402Chain(DriveChain):
     """CiA-402 drives addressed by node id (the rig description's `axis`)."""
 
     def __init__(self, network: canopen.Network, node_ids, mode: int = 10,
-                 heartbeat_s: float = 0.05, consumer_timeout_s: float = 0.5,
+                 heartbeat_s: float = 0.1, consumer_timeout_s: float = 0.5,
                  sync_timeout_s: float = 0.1, pdo_timeout_s: float = 0.02,
                  sdo_timeout_s: float = 0.3, name: str = "CAN"):
         if mode not in MODE_BITS:

@@ -72,7 +72,7 @@ def test_nmt_start_heartbeat_and_sdo_access(cia402_pair):
                    "max_torque_permille": 1000}
     assert s.drive(0, 0).node.nmt.state == "OPERATIONAL"
     assert wait_for(lambda: 1 in chain.last_heartbeat)  # its heartbeat, as configured
-    assert s.drive(0, 0).node.sdo[0x1017].raw == 50
+    assert s.drive(0, 0).node.sdo[0x1017].raw == round(chain.heartbeat_s * 1000)  # via SDO
 
 
 def test_controlword_state_machine(cia402_pair):
