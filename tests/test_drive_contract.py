@@ -5,12 +5,12 @@ python-can bus (virtual in-process, python-can-remote over 127.0.0.1)."""
 
 import contextlib
 import dataclasses
-import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from server_thread import running
 
 from drivers.connect import open_rig_io
 from drivers.errors import DriveAlarmError
@@ -65,17 +65,6 @@ class DrivePath:
         return False
 
 
-@contextlib.contextmanager
-def _running(server):
-    stop = threading.Event()
-    thread = threading.Thread(target=server.run, args=(stop,), daemon=True)
-    thread.start()
-    try:
-        yield server
-    finally:
-        stop.set()
-        thread.join(5)
-        server.close()
 
 
 @pytest.fixture(params=PATHS)
@@ -94,7 +83,7 @@ def open_drive_path(request):
             stack.callback(s.close)
             stack.callback(io.close)
             return DrivePath(io, s, code, free_running=False)
-        srv = stack.enter_context(_running(open_server(rig, cfg)))
+        srv = stack.enter_context(running(open_server(rig, cfg)))
         io = open_rig_io(rig, srv.connection())
         stack.callback(io.close)
         return DrivePath(io, srv.standin, code, free_running=True)

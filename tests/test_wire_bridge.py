@@ -1,13 +1,12 @@
 """The I/O bridge on the wire: frame format, corrupt and lost frames, the watchdog, and the
 link's byte-time model."""
 
-import contextlib
-import threading
 import time
 
 import numpy as np
 import pytest
 import serial
+from server_thread import running
 
 from drivers import bridge as host
 from drivers.bridge import BridgeBoard
@@ -23,17 +22,6 @@ from hil.standin import open_server, standin_config
 pytestmark = pytest.mark.timeout(60)
 
 
-@contextlib.contextmanager
-def running(server):
-    stop = threading.Event()
-    thread = threading.Thread(target=server.run, args=(stop,), daemon=True)
-    thread.start()
-    try:
-        yield server
-    finally:
-        stop.set()
-        thread.join(5)
-        server.close()
 
 
 def wait_for(condition, timeout_s):

@@ -1,14 +1,13 @@
 """The NSK drive chain on the wire: the protocol byte for byte (over a real pty and over the
 in-process stream), the host driver, timeouts, and what the drives do with their settings."""
 
-import contextlib
 import math
-import threading
 import time
 
 import numpy as np
 import pytest
 import serial
+from server_thread import running
 
 from drivers.errors import DriveTimeoutError
 from drivers.nsk import NskChain, NskCommandError
@@ -23,18 +22,6 @@ from hil.standin import open_server, standin_config
 pytestmark = pytest.mark.timeout(60)
 
 
-@contextlib.contextmanager
-def running(server):
-    """A stand-in server's free-running loop in a thread, stopped and closed at the end."""
-    stop = threading.Event()
-    thread = threading.Thread(target=server.run, args=(stop,), daemon=True)
-    thread.start()
-    try:
-        yield server
-    finally:
-        stop.set()
-        thread.join(5)
-        server.close()
 
 
 @pytest.fixture(params=["pty", "in-process"])
