@@ -6,11 +6,15 @@ the stand-in process, `socketcan` on a rig. Set-up (`configure_torque_mode`, `se
 loaded bus) being fine there and too slow for the tick. Every tick `sync` sends each drive's
 RPDO (controlword, target torque), then SYNC, and waits up to `pdo_timeout_s` for every
 drive's TPDO (statusword, torque actual, position actual). The host's own heartbeat goes out
-from a thread; the drives quick-stop by themselves if it, or SYNC, stops. Objects and PDO
-layout: docs/wire.md.
+from a thread; the drives quick-stop by themselves if it, or SYNC, stops. Each drive's EMCY
+(COB-ID 0x80 + node, canopen's EmcyConsumer) lands in its `DriveFeedback` as it arrives:
+a nonzero error code is an alarm before (or without) the statusword saying fault. Servo off
+is the CiA-402 Quick stop command (`quick_stop`); a drive already in fault is left as it is
+(it makes no torque) and reported, not raised. Objects and PDO layout: docs/wire.md.
 """
 
 import functools
+import logging
 import struct
 import threading
 import time
@@ -30,6 +34,7 @@ OBJECTS = {
     "tpdo1_cob": (0x1800, 1, "<L"), "sync_timeout_ms": (0x2100, 0, "<H"),
     "error_code": (0x603F, 0, "<H"), "abort_option": (0x6007, 0, "<h"),
     "controlword": (0x6040, 0, "<H"), "statusword": (0x6041, 0, "<H"),
+    "quick_stop_option": (0x605A, 0, "<h"),
     "mode": (0x6060, 0, "<b"), "mode_display": (0x6061, 0, "<b"),
     "target_torque": (0x6071, 0, "<h"), "max_torque": (0x6072, 0, "<H"),
     "rated_torque_mnm": (0x6076, 0, "<L"), "supported_modes": (0x6502, 0, "<L"),
@@ -42,6 +47,9 @@ SYNC_TAG_SHIFT = 14  # statusword bits 14-15: low bits of the SYNC counter the T
 SYNC_COUNTER_MAX = 240  # 0x1019
 MODE_BITS = {4: 1 << 3, 10: 1 << 9}  # 0x6502 bit per supported mode
 SHUTDOWN, SWITCH_ON, ENABLE_OPERATION, DISABLE_VOLTAGE, FAULT_RESET = 0x06, 0x07, 0x0F, 0x00, 0x80
+QUICK_STOP = 0x02  # controlword Quick stop: bit 1 (enable voltage) set, bit 2 clear
+FAULTED = ("fault", "fault reaction active")  # no torque; only a fault reset leaves them
+logger = logging.getLogger(__name__)
 HOST_NODE_ID = 0x7F
 # The receive thread's longest wait: it bounds how long disconnecting takes (canopen: 1 s).
 NOTIFIER_CYCLE_S = 0.05
@@ -69,12 +77,17 @@ class DriveFeedback:
     position_counts: int = 0
     received: int = 0  # TPDOs so far
     tag: int = -1  # SYNC counter (low 2 bits) the last TPDO answered
+    emcy_code: int = 0  # error code of the latest EMCY (0: none, or an error reset since)
+    emcy_register: int = 0  # its error register (0x1001)
+    emcies: int = 0  # EMCYs so far, error resets included
 
     @property
     def alarm(self) -> bool:
-        """Fault, fault reaction or quick stop active."""
-        return state_of(self.statusword) in ("fault", "fault reaction active",
-                                             "quick stop active")
+        """Fault, fault reaction or quick stop active, or an EMCY with a nonzero error code
+        not reset since (the EMCY comes when the drive detects the error: it can be ahead of
+        the statusword, or the only sign of a warning)."""
+        return self.emcy_code != 0 or state_of(self.statusword) in (
+            "fault", "fault reaction active", "quick stop active")
 
 
 class Cia402Chain(DriveChain):
@@ -83,7 +96,7 @@ class Cia402Chain(DriveChain):
     def __init__(self, network: canopen.Network, node_ids, mode: int = 10,
                  heartbeat_s: float = 0.1, consumer_timeout_s: float = 0.5,
                  sync_timeout_s: float = 0.1, pdo_timeout_s: float = 0.02,
-                 sdo_timeout_s: float = 0.3, name: str = "CAN"):
+                 sdo_timeout_s: float = 0.3, quick_stop_option: int = 0, name: str = "CAN"):
         if mode not in MODE_BITS:
             raise ValueError(f"mode must be 4 (profile torque) or 10 (cyclic synchronous "
                              f"torque), got {mode}")
@@ -93,12 +106,17 @@ class Cia402Chain(DriveChain):
         self.consumer_timeout_s = consumer_timeout_s
         self.sync_timeout_s = sync_timeout_s
         self.pdo_timeout_s = pdo_timeout_s
+        # 0x605A, written by configure_torque_mode: how a quick stop (the host's servo off, or
+        # the drive's own on lost SYNC / heartbeat) ends. 0: torque off at once, as an NSK
+        # drive's servo off (stop category 0); 2: braked to rest, then off (category 1).
+        self.quick_stop_option = quick_stop_option
         self.name = name
         self.nodes = {}
         self.feedback = {}
         self.rated_nm = {}
         self.max_permille = {}
         self.last_heartbeat = {}
+        self.stopped = {}  # node id -> the state servo(off) / quick_stop left it in
         self._cw = {}
         self._target = {}
         self._arrived = threading.Condition()
@@ -113,6 +131,7 @@ class Cia402Chain(DriveChain):
             self._cw[node_id] = DISABLE_VOLTAGE
             self._target[node_id] = 0
             network.subscribe(0x180 + node_id, self._on_tpdo)
+            node.emcy.add_callback(functools.partial(self._on_emcy, node_id))
             node.nmt.add_heartbeat_callback(functools.partial(self._heard, node_id))
         beat = can.Message(arbitration_id=0x700 + HOST_NODE_ID, data=[0x05],
                            is_extended_id=False)
@@ -169,6 +188,7 @@ class Cia402Chain(DriveChain):
         self.write(axis, "mode", self.mode)
         self.write(axis, "target_torque", 0)
         self.write(axis, "abort_option", 3)  # quick stop on a lost SYNC or heartbeat
+        self.write(axis, "quick_stop_option", self.quick_stop_option)
         self.write(axis, "sync_timeout_ms", round(self.sync_timeout_s * 1000))
         self.write(axis, "heartbeat_consumer",
                    HOST_NODE_ID << 16 | round(self.consumer_timeout_s * 1000))
@@ -180,7 +200,8 @@ class Cia402Chain(DriveChain):
         mode = self.read(axis, "mode_display")
         return {"torque_mode": mode in MODE_BITS, "mode_of_operation": mode,
                 "rated_torque_nm": self.rated_nm[axis],
-                "max_torque_permille": self.max_permille[axis]}
+                "max_torque_permille": self.max_permille[axis],
+                "quick_stop_option": self.read(axis, "quick_stop_option")}
 
     def set_torque_limit(self, axis: int, limit_nm: float):
         """0x6072: the drive never makes more than limit_nm (N m)."""
@@ -188,20 +209,66 @@ class Cia402Chain(DriveChain):
         self.write(axis, "max_torque", permille)
         self.max_permille[axis] = permille
 
-    def servo(self, axis: int, on: bool):
-        """On: Shutdown, Switch on, Enable operation; off: Shutdown (no torque)."""
+    def servo(self, axis: int, on: bool) -> str | None:
+        """On: Shutdown, Switch on, Enable operation, each checked in the statusword (from
+        quick stop active, Disable voltage first: a quick stop the host asked for ends there).
+        Off: `quick_stop`; returns the state it left the drive in."""
+        if not on:
+            return self.quick_stop(axis)
         self._target[axis] = 0
         self.write(axis, "target_torque", 0)
-        steps = ((SHUTDOWN, "ready to switch on"), (SWITCH_ON, "switched on"),
-                 (ENABLE_OPERATION, "operation enabled")) if on else \
-            ((SHUTDOWN, "ready to switch on"),)
-        for cw, want in steps:
-            self.write(axis, "controlword", cw)
-            self._cw[axis] = cw
-            got = state_of(self.read(axis, "statusword"))
-            if got != want:
-                raise DriverError(f"node {axis}: controlword 0x{cw:02X} left the drive in "
-                                  f"'{got}', expected '{want}'")
+        if state_of(self.read(axis, "statusword")) == "quick stop active":
+            self._command(axis, DISABLE_VOLTAGE, ("switch on disabled",))
+        for cw, want in ((SHUTDOWN, "ready to switch on"), (SWITCH_ON, "switched on"),
+                         (ENABLE_OPERATION, "operation enabled")):
+            self._command(axis, cw, (want,))
+        self.stopped.pop(axis, None)
+        return None
+
+    def quick_stop(self, axis: int) -> str:
+        """Target torque 0 and the Quick stop command (controlword 0x02), checked in the
+        statusword: from operation enabled the drive goes to quick stop active and, when
+        0x605A's stop is done, to switch on disabled (option 0: at once); from ready to
+        switch on / switched on straight to switch on disabled. The RPDO carries 0x02 from
+        then on, so no later tick can re-enable the drive.
+
+        A drive in fault (or fault reaction active) is not commanded, since it makes no
+        torque and Quick stop is no transition out of fault: it is logged and returned as
+        "fault (0x....)", with its 0x603F, instead of raised. Returns the state reached;
+        `stopped[axis]` keeps it."""
+        self._target[axis] = 0
+        state = state_of(self.read(axis, "statusword"))
+        if state in FAULTED:
+            code = self.read(axis, "error_code")
+            state = f"{state} (0x{code:04X})"
+            logger.warning("node %d: %s at quick stop; no torque, left as it is", axis, state)
+            self._cw[axis] = DISABLE_VOLTAGE  # bit 7 low: no fault reset by the RPDO
+        else:
+            self.write(axis, "target_torque", 0)
+            state = self._command(axis, QUICK_STOP, ("quick stop active", "switch on disabled"))
+        self.stopped[axis] = state
+        return state
+
+    def wait_state(self, axis: int, want: tuple[str, ...], timeout_s: float) -> str:
+        """Poll the statusword (SDO) until the drive is in one of `want`, at most timeout_s
+        (wall clock); returns the last state read (the caller checks it)."""
+        deadline = time.monotonic() + timeout_s
+        while (state := state_of(self.read(axis, "statusword"))) not in want and \
+                time.monotonic() < deadline:
+            time.sleep(0.005)
+        return state
+
+    def _command(self, axis: int, cw: int, want: tuple[str, ...]) -> str:
+        """Write a controlword (SDO, and the RPDO's from now on); the state the statusword
+        shows must be one of `want`."""
+        self.write(axis, "controlword", cw)
+        self._cw[axis] = cw
+        got = state_of(self.read(axis, "statusword"))
+        if got not in want:
+            expected = " or ".join(f"'{w}'" for w in want)
+            raise DriverError(f"node {axis}: controlword 0x{cw:02X} left the drive in "
+                              f"'{got}', expected {expected}")
+        return got
 
     def alarms(self, axis: int) -> list[str]:
         """The drive's error code 0x603F as hex (e.g. '0x8130'), and 'heartbeat lost' when
@@ -210,6 +277,9 @@ class Cia402Chain(DriveChain):
         code = self.read(axis, "error_code")
         if code:
             out.append(f"0x{code:04X}")
+        emcy = self.feedback[axis].emcy_code
+        if emcy and emcy != code:  # an EMCY the error code no longer shows
+            out.append(f"EMCY 0x{emcy:04X}")
         seen = self.last_heartbeat.get(axis)
         if seen is not None and time.monotonic() - seen > 3 * self.heartbeat_s:
             out.append("heartbeat lost")
@@ -220,6 +290,9 @@ class Cia402Chain(DriveChain):
         for cw in (DISABLE_VOLTAGE, FAULT_RESET, DISABLE_VOLTAGE):
             self.write(axis, "controlword", cw)
         self._cw[axis] = DISABLE_VOLTAGE
+        if not self.read(axis, "error_code"):  # reset: the EMCY it answered is history too
+            with self._arrived:
+                self.feedback[axis].emcy_code = self.feedback[axis].emcy_register = 0
 
     # -- every tick -----------------------------------------------------------------------
     def set_torque(self, axis: int, tau_nm: float):
@@ -254,6 +327,18 @@ class Cia402Chain(DriveChain):
 
     def _heard(self, node_id: int, state: int):
         self.last_heartbeat[node_id] = time.monotonic()
+
+    def _on_emcy(self, node_id: int, entry: canopen.emcy.EmcyError):
+        """canopen's EMCY consumer callback (the network's receive thread)."""
+        with self._arrived:
+            fb = self.feedback[node_id]
+            fb.emcies += 1
+            reset = entry.code & 0xFF00 == 0  # 0x00xx: error reset / no error (CiA 301)
+            fb.emcy_code = 0 if reset else entry.code
+            fb.emcy_register = entry.register
+        if not reset:
+            logger.warning("node %d: EMCY %s, error register 0x%02X", node_id, entry,
+                           entry.register)
 
     def _on_tpdo(self, can_id, data, timestamp):
         axis = can_id - 0x180

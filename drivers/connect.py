@@ -23,9 +23,17 @@ CHAIN_BAUDRATE = 9600  # the NSK drivers' RS-232C line
 
 
 def open_rig_io(rig: RigDescription, connection: dict, chain_timeout_s: float = 0.5,
-                reply_timeout_s: float = 0.02, **cia402_options) -> RigIO:
+                reply_timeout_s: float = 0.02, period_s: float | None = None,
+                reply_budget_s: float | None = None, **cia402_options) -> RigIO:
     """RigIO over the links in `connection`; cia402_options go to Cia402Chain (mode,
-    heartbeat_s, sync_timeout_s, pdo_timeout_s, ...)."""
+    heartbeat_s, sync_timeout_s, pdo_timeout_s, ...).
+
+    period_s: the control period (s) of the loop that will tick the rig. With it, a tick
+    waits for the bridge's answer at most bridge.BUDGET_SHARE of the period (or
+    `reply_budget_s`, s, when given); an answer later than that is taken at the next read.
+    Without either, every exchange waits up to `reply_timeout_s` for its answer, as a
+    caller that does not pace ticks (a script, a set-up tool) wants; a real-time loop
+    should pass its period."""
     uses = {j.drive for j in rig.joints}
     for kind, key in (("nsk", "nsk_chain"), ("cia402", "can")):
         if kind in uses and not connection.get(key):
@@ -35,7 +43,8 @@ def open_rig_io(rig: RigDescription, connection: dict, chain_timeout_s: float = 
     try:
         bridge = connection["bridge"]
         board = BridgeBoard.open(bridge["port"], bridge.get("baudrate") or BRIDGE_BAUDRATE,
-                                 reply_timeout_s=reply_timeout_s)
+                                 reply_timeout_s=reply_timeout_s, period_s=period_s,
+                                 reply_budget_s=reply_budget_s)
         links.append(board)
         chain = None
         if "nsk" in uses:

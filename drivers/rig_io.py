@@ -6,6 +6,7 @@ through a board counter; a joint on a CiA-402 drive (`drive = "cia402"` in the r
 description) takes its torque and gives its angle through its PDOs on CAN.
 """
 
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -42,6 +43,12 @@ class Measurement:
     enabled: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=bool))
     seq: int = 0
     lost_frames: int = 0  # frames missing from the sequence so far
+    # Ticks that used the previous tick's frame again: the board's answer missed the
+    # exchange's budget and had not come by the next read either (cumulative).
+    stale_frames: int = 0
+    # While the frame in use is a repeat, how long ago the board's newest answer came (s);
+    # 0.0 while frames are fresh; None when the board does not say (lockstep).
+    frame_age_s: float | None = None
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -133,6 +140,13 @@ class RigIO:
         self._drive_counts = np.zeros(len(self._joints), dtype=np.int64)
         self.measurement = Measurement()
         self.frame: BoardFrame | None = None
+        # The board's non-blocking look for an answer that missed its exchange's budget
+        # (drivers.bridge.BridgeBoard.refresh); a lockstep board always answers at once.
+        self._refresh = getattr(board, "refresh", None)
+        self._repeat = False  # the last write got the frame before it again
+        self._timed = hasattr(board, "rx_time")  # the board says when its answers came
+        if self._timed:
+            self.measurement.frame_age_s = 0.0
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
         self.clamped = 0  # ticks where a command exceeded a torque limit
 
@@ -151,14 +165,24 @@ class RigIO:
         return readback
 
     def enable(self):
-        """Servo on for every drive; refused while any drive has an alarm latched."""
+        """Servo on for every drive; refused while any drive has an alarm latched.
+
+        Once frames flow to a free-running board, a zero-torque frame follows every drive
+        command: one NSK command takes some 20-30 ms on its 9600 baud line, and eight of them
+        in a row would trip the bridge's 50 ms watchdog and the CiA-402 drives' SYNC timeout."""
+        keep_alive = self.frame is not None and getattr(self.board, "free_running", False)
+        zero = np.zeros((2, 2))
         for j, chain in zip(self._joints, self._chains, strict=True):
             alarms = chain.alarms(j.axis)
             if alarms:
                 raise DriveAlarmError(f"axis {j.axis} ({j.arm} joint {j.joint}) has alarms "
                                       f"{alarms}; clear them first")
+            if keep_alive:
+                self.write(zero)
         for j, chain in zip(self._joints, self._chains, strict=True):
             chain.servo(j.axis, True)
+            if keep_alive:
+                self.write(zero)
 
     def disable(self):
         """Zero torque, then servo off on every drive."""
@@ -204,7 +228,20 @@ class RigIO:
 
     # -- every tick -----------------------------------------------------------------------
     def read(self) -> Measurement:
-        """The newest measurement (from the frame of the last exchange)."""
+        """The newest measurement: from the frame of the last exchange or, when that
+        exchange gave up on its answer within its budget, from the answer if it has come
+        since (taken without waiting); otherwise the frame is used again and counted in
+        `stale_frames`."""
+        if self._repeat:
+            self._repeat = False
+            frame = self._refresh() if self._refresh is not None else None
+            if frame is not None:
+                self._receive(frame)
+            else:
+                m = self.measurement
+                m.stale_frames += 1
+                if self._timed and self.board.rx_time is not None:
+                    m.frame_age_s = time.monotonic() - self.board.rx_time
         return self.measurement
 
     def write(self, tau: np.ndarray) -> Measurement:
@@ -224,7 +261,9 @@ class RigIO:
             # SYNC first: in lockstep the board exchange steps the plant, and the drives
             # must have applied their new targets by then.
             self._feedback = self.cia402.sync()
-        self._receive(self.board.exchange(self._codes))
+        frame = self.board.exchange(self._codes)
+        self._repeat = self.frame is not None and frame.seq == self.frame.seq
+        self._receive(frame)
         return self.measurement
 
     def _receive(self, frame: BoardFrame):
@@ -232,6 +271,8 @@ class RigIO:
         if self.frame is not None:
             gap = (frame.seq - self.frame.seq) % 65536
             m.lost_frames += max(0, gap - 1)
+            if gap and self._timed:
+                m.frame_age_s = 0.0
         self.frame = frame
         m.seq = frame.seq
         self._convert()

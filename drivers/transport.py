@@ -32,6 +32,11 @@ class BoardFrame:
 class BoardTransport(ABC):
     """The I/O board link: one exchange per tick."""
 
+    # True when the board runs on its own clock and stops the drives by itself when frames
+    # stop (the bridge's watchdog): the host must then exchange a frame every period, also
+    # while it sets the drives up. A lockstep board moves only when exchanged with.
+    free_running = False
+
     def exchange(self, dac_codes: np.ndarray) -> BoardFrame:
         """Send the DAC codes for the next period; returns the board's newest frame."""
         if self.closed:

@@ -20,7 +20,15 @@ import numpy as np
 from numba import njit
 
 from firmware_sim.cia402 import Cia402Drive
-from firmware_sim.drive import ALARM_INJECTED, DriveModel
+from firmware_sim.drive import (
+    ALARM_INJECTED,
+    DRV_ALARMED,
+    DRV_FIELDS,
+    RAISED_BITS,
+    DriveModel,
+    drive_supervise,
+    drive_torque,
+)
 from firmware_sim.dynamics import P_L1
 from firmware_sim.faults import Fault, FaultPlan
 from firmware_sim.nsk_chain import NskChain
@@ -50,9 +58,34 @@ STATUS_ENABLE_BIT0 = 8
 # what it is (Table D-2 constants, its offset and noise) and the ADC channel it is wired to.
 (ACC_ARM, ACC_RADIUS, ACC_ALONG_Y, ACC_ZERO_V, ACC_SENS, ACC_BIAS_G, ACC_V_MIN, ACC_V_MAX,
  ACC_NOISE_G, ACC_ADC) = range(10)
-# Columns of its counter table (one row per joint wired to a board counter).
-CTR_ARM, CTR_JOINT, CTR_CHANNEL, CTR_COUNTS_PER_REV, CTR_DIRECTION, CTR_ORIGIN = range(6)
+# Columns of its table of the joints on NSK drives (one row each, in joint order; row r is
+# also the drive's row in the drives' table): the joint, its board counter (counts per rev,
+# direction, power-up value), its DAC channel and its status bit (the joint's index).
+(NSK_ARM, NSK_JOINT, NSK_COUNTER, NSK_COUNTS_PER_REV, NSK_DIRECTION, NSK_ORIGIN, NSK_DAC,
+ NSK_STATUS_BIT) = range(8)
+NSK_FIELDS = NSK_STATUS_BIT + 1
+ACC_FIELDS = ACC_ADC + 1
 NOISE_BLOCK_STEPS = 4096  # integration steps of accelerometer noise drawn per numpy call
+MAX_NSK_JOINTS = 4  # both arms' joints
+
+# Everything the board's compiled tick reads and writes besides the plant, the anti-aliasing
+# filter and the noise stream, as the fields of one numpy record: like DualArmPlant.record,
+# one argument costs a fraction of a dozen arrays. The shapes are the board's (its channels,
+# at most four joints on NSK drives), so one compiled tick serves every wiring: n_nsk rows
+# of nsk and drives and n_accel rows of accel and volts are wired. StandIn's arrays (_dac,
+# _drive_table, _counters, ...) are views of these fields.
+BOARD_FIELDS = (("dac", np.int64, (N_DAC,)),  # DAC codes held on the outputs
+                ("tau_cmd", np.float64, (2, 2)),  # the joints' torques from their drives
+                ("nsk", np.int64, (MAX_NSK_JOINTS, NSK_FIELDS)),  # NSK_* columns
+                ("drives", np.float64, (MAX_NSK_JOINTS, DRV_FIELDS)),  # their drives, DRV_*
+                ("n_nsk", np.int64, ()),
+                ("accel", np.float64, (N_ADC, ACC_FIELDS)),  # ACC_* columns
+                ("volts", np.float64, (N_ADC,)),  # each accelerometer's filtered output
+                ("n_accel", np.int64, ()),
+                ("vibration", np.float64, (2,)),  # structural vibration: m/s^2, Hz
+                ("antialias", np.bool_, ()),  # the anti-aliasing filter in the chain
+                ("counters", np.uint32, (N_COUNTERS,)), ("adc", np.int16, (N_ADC,)))
+BOARD_DTYPE = np.dtype(list(BOARD_FIELDS), align=True)
 
 
 @dataclass(frozen=True)
@@ -135,43 +168,70 @@ class BoardSample:
     status: int
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _latch(q, volts, accel, counters_table, counters, adc):
+def _latch(q, volts, accel, nsk, counters, adc):
     """The registers at the end of a tick: each counter from its joint's angle, each ADC
     code from its accelerometer's filtered voltage (channels not wired read 0)."""
-    for r in range(counters_table.shape[0]):
-        w = counters_table[r]
-        counters[w[CTR_CHANNEL]] = counter_value(q[w[CTR_ARM], w[CTR_JOINT]],
-                                                 w[CTR_COUNTS_PER_REV], w[CTR_DIRECTION],
-                                                 w[CTR_ORIGIN])
+    for r in range(nsk.shape[0]):
+        w = nsk[r]
+        counters[w[NSK_COUNTER]] = counter_value(q[w[NSK_ARM], w[NSK_JOINT]],
+                                                 w[NSK_COUNTS_PER_REV], w[NSK_DIRECTION],
+                                                 w[NSK_ORIGIN])
     for c in range(accel.shape[0]):
         adc[int(accel[c, ACC_ADC])] = adc_code(volts[c])
 
 
 @njit(cache=True, error_model="numpy")
-def latch_registers(q, volts, accel, counters_table, counters, adc):
+def latch_registers(q, volts, accel, nsk, counters, adc):
     """`_latch` on its own (at power-up, before the first tick)."""
-    _latch(q, volts, accel, counters_table, counters, adc)
+    _latch(q, volts, accel, nsk, counters, adc)
 
 
-@njit(cache=True, error_model="numpy")
-def tick_kernel(plant, tau_cmd, h, n_sub, hist, accel, noise, noise_row, vibration, sos, zi,
-                volts, antialias, counters_table, counters, adc):
-    """One period of the rig behind the I/O board, in one compiled call: the plant with the
-    drives' torques held (plant = DualArmPlant.record, advance_kernel), the accelerometer
-    chain at the plant rate (sensor, anti-aliasing filter), and the registers latched at
-    the end (counters, ADC codes).
+# The DAC's volts for a code, compiled from the sensors' own function (inlined where used).
+_dac_volts = njit(error_model="numpy", inline="always")(dac_volts)
 
-    accel: the accelerometer table (ACC_* columns); noise[noise_row:noise_row + n_sub]: this
-    tick's standard normals per step and channel (zeros without noise); vibration:
-    (amplitude g, Hz, plant time at the end of the tick, tick duration); sos, zi: the
-    anti-aliasing filter's sections and per-channel state; volts (out): each channel's
-    filtered voltage after the tick. The filter runs on every integration step, so
-    vibration above half the control rate is attenuated before the ADC samples it, as on
-    the rig.
-    """
-    advance_kernel(plant, tau_cmd, h, n_sub, hist)
-    P, q = plant[0].P, plant[0].q
-    amplitude, hz, t_end, duration = vibration
+
+@njit(cache=True, error_model="numpy", inline="always")
+def nsk_torques(dac, drives, nsk, enabled, tau):
+    """Each NSK drive's torque (N m, joint frame) from the DAC voltage on its analog input,
+    into tau (2 x 2); nothing on an arm whose enable input is open (bit `arm` of `enabled`
+    clear), and its drives see no command at all then (they keep their last demand)."""
+    for r in range(nsk.shape[0]):
+        arm = nsk[r, NSK_ARM]
+        motor = 0.0
+        if enabled >> arm & 1:
+            motor = drive_torque(drives, r, _dac_volts(dac[nsk[r, NSK_DAC]]))
+        tau[arm, nsk[r, NSK_JOINT]] = nsk[r, NSK_DIRECTION] * motor
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def nsk_supervise(q, qd, drives, nsk, dt):
+    """Show each NSK drive its joint's state (motor frame) after a step of dt s; returns the
+    alarms raised, drive r's RAISED bits shifted by RAISED_BITS * r."""
+    raised = 0
+    for r in range(nsk.shape[0]):
+        arm, joint, direction = nsk[r, NSK_ARM], nsk[r, NSK_JOINT], nsk[r, NSK_DIRECTION]
+        raised |= drive_supervise(drives, r, direction * qd[arm, joint],
+                                  direction * q[arm, joint], dt) << (RAISED_BITS * r)
+    return raised
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def nsk_alarm_outputs(drives, nsk):
+    """The status word's alarm bits of the NSK drives."""
+    bits = 0
+    for r in range(nsk.shape[0]):
+        if drives[r, DRV_ALARMED] != 0.0:
+            bits |= 1 << (STATUS_ALARM_BIT0 + nsk[r, NSK_STATUS_BIT])
+    return bits
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _accelerometers(P, hist, n_sub, accel, volts, noise, noise_row, vibration, t_end, duration,
+                    sos, zi, antialias):
+    """Every accelerometer channel through the tick at the plant rate: link 2's
+    acceleration at the sensor, its volts (offset, noise, vibration, clipping) and the
+    anti-aliasing filter; volts (out): each channel's filtered voltage at the end."""
+    amplitude, hz = vibration[0], vibration[1]
     for c in range(accel.shape[0]):
         row = accel[c]
         a = int(row[ACC_ARM])
@@ -191,7 +251,38 @@ def tick_kernel(plant, tau_cmd, h, n_sub, hist, accel, noise, noise_row, vibrati
             if antialias:
                 v = sos_sample(sos, state, v)
         volts[c] = v
-    _latch(q, volts, accel, counters_table, counters, adc)
+
+
+@njit(cache=True, error_model="numpy")
+def tick_kernel(plant, board, enabled, h, n_sub, hist, noise, noise_row, t_end, duration,
+                sos, zi):
+    """One period of the rig behind the I/O board, in one compiled call: the NSK drives'
+    torques from the DAC codes held (nsk_torques), the plant with the torques held
+    (advance_kernel), the accelerometer chain at the plant rate (sensor, anti-aliasing
+    filter), the registers latched at the end (counters, ADC codes), and the drives'
+    supervision of the new state (nsk_supervise).
+
+    plant: DualArmPlant.record; board: StandIn's record (BOARD_FIELDS), its tau_cmd holding
+    the torques of joints on CiA-402 drives (from Python); enabled: the arms' enable inputs
+    as bits (1 Left, 2 Right); noise[noise_row:noise_row + n_sub]: this tick's standard
+    normals per step and channel (zeros without noise); t_end: plant time at the end of the
+    tick, duration: its length (s); sos, zi: the anti-aliasing filter's sections and
+    per-channel state. The filter runs on every integration step, so vibration above half
+    the control rate is attenuated before the ADC samples it, as on the rig.
+
+    Returns (alarms raised, as nsk_supervise; the NSK drives' alarm bits of the status word).
+    """
+    b = board[0]
+    nsk, drives = b.nsk[:b.n_nsk], b.drives[:b.n_nsk]
+    accel, volts = b.accel[:b.n_accel], b.volts[:b.n_accel]
+    nsk_torques(b.dac, drives, nsk, enabled, b.tau_cmd)
+    advance_kernel(plant, b.tau_cmd, h, n_sub, hist)
+    q = plant[0].q
+    _accelerometers(plant[0].P, hist, n_sub, accel, volts, noise, noise_row, b.vibration, t_end,
+                    duration, sos, zi, b.antialias)
+    _latch(q, volts, accel, nsk, b.counters, b.adc)
+    raised = nsk_supervise(q, plant[0].qd, drives, nsk, duration)
+    return raised, nsk_alarm_outputs(drives, nsk)
 
 
 class StandIn:
@@ -203,64 +294,84 @@ class StandIn:
         self.plant = DualArmPlant(self.config.plant)
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
-        arms = self.plant.params
         self.faults = FaultPlan(cfg.faults)
+        on_nsk = [w for w in cfg.joints if w.drive == "nsk"]
+        if len(on_nsk) > MAX_NSK_JOINTS or len(cfg.accels) > N_ADC:
+            raise ValueError(f"the board takes at most {MAX_NSK_JOINTS} joints on NSK drives "
+                             f"and {N_ADC} accelerometers")
+        self._board = np.zeros(1, dtype=BOARD_DTYPE)
+        board = {name: self._board[name][0] for name, _, shape in BOARD_FIELDS if shape}
+        self._board["n_nsk"], self._board["n_accel"] = len(on_nsk), len(cfg.accels)
+        self._board["vibration"] = (cfg.vibration_amplitude, cfg.vibration_hz)
+        self._board["antialias"] = cfg.antialias
+        # Joints on NSK drives have a board counter and a DAC channel; CiA-402 drives report
+        # their own angle and take their torque over the CAN bus.
+        self._nsk = board["nsk"][:len(on_nsk)]
+        self._nsk[:] = np.array([[w.arm, w.joint, w.counter_channel, w.counts_per_rev,
+                                  w.direction, w.origin_counts, w.dac_channel,
+                                  cfg.joints.index(w)] for w in on_nsk],
+                                dtype=np.int64).reshape(-1, NSK_FIELDS)
+        self._drive_table = board["drives"][:len(on_nsk)]
         self.drives = {}
         for w in cfg.joints:
-            tau_max, qd_max = arms[w.arm].tau_max[w.joint], arms[w.arm].qd_max[w.joint]
-            if w.drive == "cia402":
-                drive = Cia402Drive(w.axis, tau_max, qd_max, w.counts_per_rev, w.direction,
-                                    w.origin_counts, self.faults, w.name)
-            else:
-                drive = DriveModel(tau_max=tau_max, qd_max=qd_max, counts_per_rev=w.counts_per_rev)
-            self.drives[(w.arm, w.joint)] = drive
-        nsk = {w.axis: self.drives[(w.arm, w.joint)] for w in cfg.joints if w.drive == "nsk"}
+            self.drives[(w.arm, w.joint)] = self._new_drive(w, on_nsk)
+        self._nsk_drives = [self.drives[(w.arm, w.joint)] for w in on_nsk]
+        nsk = {w.axis: self.drives[(w.arm, w.joint)] for w in on_nsk}
         self.chain = NskChain(nsk) if nsk else None
+        # Per joint on a CiA-402 drive: (arm, joint, direction, drive), in joint order.
+        self._cia402 = [(w.arm, w.joint, w.direction, self.drives[(w.arm, w.joint)])
+                        for w in cfg.joints if w.drive == "cia402"]
         self.can_network = None
-        if any(w.drive == "cia402" for w in cfg.joints):
+        if self._cia402:
             bus = can.Bus(interface="virtual", channel=cfg.can_channel)
             self.can_network = canopen.Network(bus)
             self.can_network.NOTIFIER_CYCLE = 0.05  # so close() takes 50 ms, not canopen's 1 s
             self.can_network.connect()
             # The drives leave the bus when the stand-in is closed or dropped.
             self._off_bus = weakref.finalize(self, self.can_network.disconnect)
-            for w in cfg.joints:
-                if w.drive == "cia402":
-                    self.drives[(w.arm, w.joint)].attach(self.can_network)
-        for w in cfg.joints:  # every drive's resolver reads the power-up pose
-            self._supervise(w, 0.0)
+            for _, _, _, d in self._cia402:
+                d.attach(self.can_network)
+        # Every drive's resolver reads the power-up pose.
+        self._latch_raised(nsk_supervise(self.plant.q, self.plant.qd, self._drive_table,
+                                         self._nsk, 0.0))
+        self._supervise_cia402(self.plant.q, self.plant.qd, 0.0)
         self.enable_input = [True, True]
-        self._dac = np.zeros(N_DAC, dtype=np.int64)
+        self._dac, self._tau_cmd = board["dac"], board["tau_cmd"]
         self._filter = AntiAliasFilter(cfg.antialias_r_ohm, cfg.antialias_c_farad,
                                        cfg.plant.rate_hz, len(cfg.accels))
-        self._volts = np.zeros(len(cfg.accels))
         self._seq = 0
         specs = [ACCEL_TYPES[a.sensor_type] for a in cfg.accels]
-        self._accel = np.array([[a.arm, a.radius, a.axis == "y", s.zero_v, s.sensitivity_v_per_g,
-                                 a.bias_g, s.v_min, s.v_max, s.noise_g, a.adc_channel]
-                                for a, s in zip(cfg.accels, specs, strict=True)],
-                               dtype=np.float64).reshape(-1, ACC_ADC + 1)
-        # Joints on NSK drives have a board counter; CiA-402 drives report their own angle.
-        self._counter_table = np.array([[w.arm, w.joint, w.counter_channel, w.counts_per_rev,
-                                         w.direction, w.origin_counts]
-                                        for w in cfg.joints if w.drive == "nsk"],
-                                       dtype=np.int64).reshape(-1, CTR_ORIGIN + 1)
-        self._counters = np.zeros(N_COUNTERS, dtype=np.uint32)
-        self._adc = np.zeros(N_ADC, dtype=np.int16)
-        self._tau_cmd = np.zeros((2, 2))
+        self._accel = board["accel"][:len(cfg.accels)]
+        self._accel[:] = np.array([[a.arm, a.radius, a.axis == "y", s.zero_v,
+                                    s.sensitivity_v_per_g, a.bias_g, s.v_min, s.v_max,
+                                    s.noise_g, a.adc_channel]
+                                   for a, s in zip(cfg.accels, specs, strict=True)],
+                                  dtype=np.float64).reshape(-1, ACC_FIELDS)
+        self._volts = board["volts"][:len(cfg.accels)]
+        self._counters, self._adc = board["counters"], board["adc"]
         self._noise = np.zeros((0, len(cfg.accels)))
         self._noise_at = 0
-        # Per joint: (arm, joint, direction, DAC channel, drive, on CiA-402), in joint order.
-        self._wired = [(w.arm, w.joint, w.direction, w.dac_channel, self.drives[(w.arm, w.joint)],
-                        w.drive == "cia402") for w in cfg.joints]
+        self._span = (None,)  # (duration, its integration steps, their length, their sum)
         for i, a in enumerate(cfg.accels):
             spec = ACCEL_TYPES[a.sensor_type]
             v0 = spec.zero_v + spec.sensitivity_v_per_g * a.bias_g
             self._volts[i] = v0
             self._filter.settle(i, v0)
-        latch_registers(self.plant.q, self._volts, self._accel, self._counter_table,
-                        self._counters, self._adc)
+        latch_registers(self.plant.q, self._volts, self._accel, self._nsk, self._counters,
+                        self._adc)
+        self._alarm_bits = self._alarm_outputs()
         self.last = self._sample()
+
+    def _new_drive(self, w: JointWiring, on_nsk: list[JointWiring]):
+        """The drive of joint w: an NSK drive on its row of the drives' table, or a CiA-402
+        drive."""
+        arm = self.plant.params[w.arm]
+        tau_max, qd_max = arm.tau_max[w.joint], arm.qd_max[w.joint]
+        if w.drive == "cia402":
+            return Cia402Drive(w.axis, tau_max, qd_max, w.counts_per_rev, w.direction,
+                               w.origin_counts, self.faults, w.name)
+        return DriveModel(tau_max=tau_max, qd_max=qd_max, counts_per_rev=w.counts_per_rev,
+                          table=self._drive_table, row=on_nsk.index(w))
 
     # -- the drive chain ------------------------------------------------------------------
     def drive(self, arm: int, joint: int) -> DriveModel:
@@ -290,7 +401,7 @@ class StandIn:
         codes = np.asarray(dac_codes, dtype=np.int64)
         if codes.shape != (N_DAC,):
             raise ValueError(f"dac_codes must have {N_DAC} channels, got shape {codes.shape}")
-        self._dac[:] = codes
+        self._dac[...] = codes
 
     @property
     def dac(self) -> np.ndarray:
@@ -308,88 +419,109 @@ class StandIn:
         return self.enable_input[arm] and not (self.faults.faults and self.faults.active(
             "estop", self.plant.t, ("left", "right")[arm]))
 
+    def _enabled_arms(self) -> int:
+        """Both arms' enable inputs after injected faults as bits (1 Left, 2 Right)."""
+        if self.faults.faults:
+            return (1 if self.enabled(0) else 0) | (2 if self.enabled(1) else 0)
+        left, right = self.enable_input
+        return (1 if left else 0) | (2 if right else 0)
+
     def joint_torques(self) -> np.ndarray:
         """Torque (N m) on each joint: NSK drives from the DAC voltage on their analog
         input, CiA-402 drives from their own state; nothing while the arm's e-stop is open."""
-        return self._drive_torques(np.zeros((2, 2)))
-
-    def _drive_torques(self, tau: np.ndarray) -> np.ndarray:
-        """joint_torques into tau (in place)."""
-        dac = self._dac.tolist()
-        enabled = (self.enabled(0), self.enabled(1))
-        for arm, joint, direction, channel, d, cia402 in self._wired:
-            motor = 0.0
-            if enabled[arm]:
-                motor = d.torque() if cia402 else d.torque(dac_volts(dac[channel]))
-            tau[arm, joint] = direction * motor
+        tau = np.zeros((2, 2))
+        enabled = self._enabled_arms()
+        self._cia402_torques(tau, enabled)
+        nsk_torques(self._dac, self._drive_table, self._nsk, enabled, tau)
         return tau
 
+    def _cia402_torques(self, tau: np.ndarray, enabled: int):
+        """The CiA-402 drives' torques into tau (in place); enabled: _enabled_arms."""
+        for arm, joint, direction, d in self._cia402:
+            motor = d.torque() if enabled >> arm & 1 else 0.0
+            tau[arm, joint] = direction * motor
+
     def step(self, duration: float):
-        """Run plant and analog sensor chain for `duration` s with the present outputs, and
-        latch the registers."""
-        plant, cfg = self.plant, self.config
-        n = plant.substeps(duration)
-        h = duration / n
-        vibration = (float(cfg.vibration_amplitude), float(cfg.vibration_hz), plant.t + n * h,
-                     float(duration))
+        """Run drives, plant and analog sensor chain for `duration` s with the present
+        outputs, latch the registers, and let the drives supervise the new state."""
+        plant = self.plant
+        if duration != self._span[0]:  # the integration steps of a tick, counted once
+            n = plant.substeps(duration)
+            self._span = (duration, n, duration / n, n * (duration / n))
+        _, n, h, nh = self._span
         noise, row = self._noise_steps(n)
-        tick_kernel(plant.record, self._drive_torques(self._tau_cmd), h, n, plant.history(n),
-                    self._accel, noise, row, vibration, self._filter.sos, self._filter.state,
-                    self._volts, cfg.antialias, self._counter_table, self._counters, self._adc)
-        plant.t += n * h
-        t = plant.t
-        q, qd = plant.q.tolist(), plant.qd.tolist()
-        for arm, joint, direction, _, d, cia402 in self._wired:
-            if cia402:
-                d.supervise(t, q[arm][joint], qd[arm][joint], duration)
-            else:
-                d.supervise(direction * qd[arm][joint], direction * q[arm][joint], duration)
-        if self.faults.faults:
-            for w in cfg.joints:
-                if w.drive == "nsk" and self.faults.fire_once("drive-alarm", t, w.name):
-                    self.drives[(w.arm, w.joint)].raise_alarm(ALARM_INJECTED)
+        enabled = self._enabled_arms()
+        if self._cia402:
+            self._cia402_torques(self._tau_cmd, enabled)
+        raised, self._alarm_bits = tick_kernel(
+            plant.record, self._board, enabled, h, n, plant.history(n), noise, row,
+            plant.t + nh, float(duration), self._filter.sos, self._filter.state)
+        plant.t += nh
+        if raised:
+            self._latch_raised(raised)
+        if self._cia402 or self.faults.faults:  # Python's part; then recount the alarm bits
+            self._supervise_cia402(plant.q.tolist(), plant.qd.tolist(), duration)
+            self._inject_drive_alarms()
+            self._alarm_bits = self._alarm_outputs()
+
+    def _latch_raised(self, raised: int):
+        """Put the alarms the compiled supervision raised on the NSK drives' lists."""
+        for r, d in enumerate(self._nsk_drives):
+            d.latch(raised >> (RAISED_BITS * r) & ((1 << RAISED_BITS) - 1))
+
+    def _supervise_cia402(self, q, qd, duration: float):
+        """Show the CiA-402 drives their joints' state (q, qd: 2 x 2) after a step of
+        `duration` s."""
+        for arm, joint, _, d in self._cia402:
+            d.supervise(self.plant.t, q[arm][joint], qd[arm][joint], duration)
+
+    def _inject_drive_alarms(self):
+        """Injected drive alarms that are due, on the NSK drives."""
+        if not self.faults.faults:
+            return
+        t = self.plant.t
+        for w in self.config.joints:
+            if w.drive == "nsk" and self.faults.fire_once("drive-alarm", t, w.name):
+                self.drives[(w.arm, w.joint)].raise_alarm(ALARM_INJECTED)
+
+    def _alarm_outputs(self) -> int:
+        """The status word's alarm bits, from every drive's alarm output."""
+        status = 0
+        for k, w in enumerate(self.config.joints):
+            if self.drives[(w.arm, w.joint)].alarm_output:
+                status |= 1 << (STATUS_ALARM_BIT0 + k)
+        return status
 
     def _noise_steps(self, n: int) -> tuple[np.ndarray, int]:
         """(block, row): block[row:row + n] are the next n steps (x channels) of the
         accelerometers' seeded noise stream, in standard deviations; zeros without noise.
         Drawn NOISE_BLOCK_STEPS at a time (one numpy call per block, not per tick): the
         stream, and so every run, is the same."""
-        channels = len(self.config.accels)
-        if not self.config.noise:
-            if self._noise.shape[0] < n:
-                self._noise = np.zeros((n, channels))
-            return self._noise, 0
-        at, block = self._noise_at, self._noise
-        if at + n > block.shape[0]:
-            rest = block[at:].copy()
-            if block.shape[0] < n:
-                block = self._noise = np.empty((max(n, NOISE_BLOCK_STEPS), channels))
-            block[:len(rest)] = rest
-            self._rng.standard_normal(out=block[len(rest):])
-            at = 0
+        at = self._noise_at
+        if at + n > self._noise.shape[0]:
+            at = self._next_noise_block(n)
         self._noise_at = at + n
-        return block, at
+        return self._noise, at
 
-    def _supervise(self, w: JointWiring, duration: float):
-        """Show a joint's drive its state after a step of `duration` s."""
-        d = self.drives[(w.arm, w.joint)]
-        q, qd = self.plant.q[w.arm, w.joint], self.plant.qd[w.arm, w.joint]
-        if w.drive == "cia402":
-            d.supervise(self.plant.t, q, qd, duration)
+    def _next_noise_block(self, n: int) -> int:
+        """A new block that starts with what is left of the old one (at least n steps);
+        returns 0, where the next steps now are."""
+        rest = self._noise[self._noise_at:].copy()
+        if self._noise.shape[0] < n:
+            self._noise = np.empty((max(n, NOISE_BLOCK_STEPS), len(self.config.accels)))
+        block = self._noise
+        block[:len(rest)] = rest
+        if self.config.noise:
+            self._rng.standard_normal(out=block[len(rest):])
         else:
-            d.supervise(w.direction * qd, w.direction * q, duration)
+            block[len(rest):] = 0.0
+        return 0
 
     def _sample(self) -> BoardSample:
         counters, adc = self._counters.copy(), self._adc.copy()
         if self.faults.faults:
             self._sensor_faults(counters, adc)
-        status = 0
-        for k, (_, _, _, _, d, _) in enumerate(self._wired):
-            if d.alarm_output:
-                status |= 1 << (STATUS_ALARM_BIT0 + k)
-        for arm in range(2):
-            if self.enabled(arm):
-                status |= 1 << (STATUS_ENABLE_BIT0 + arm)
+        status = self._alarm_bits | self._enabled_arms() << STATUS_ENABLE_BIT0
         self._seq = (self._seq + 1) & 0xFFFF
         return BoardSample(self._seq, counters, adc, status)
 

@@ -74,6 +74,7 @@ class BridgeDevice:
         self.trips = 0
         self.last_rx_t: float | None = None  # plant time of the last good host frame
         self.tripped = False
+        self.trip_t: float | None = None  # plant time the outputs last went to zero
 
     def receive(self, data: bytes, t: float) -> list[np.ndarray]:
         """Decode bytes from the host at plant time t; returns the DAC codes of every good
@@ -125,9 +126,12 @@ class BridgeDevice:
         watchdog_s; before the first frame the outputs are zero anyway)."""
         if self.last_rx_t is None:
             return True
-        if t - self.last_rx_t >= self.watchdog_s:
+        # Plant time is a float sum of periods: without the nanosecond of slack the trip
+        # would come one tick late whenever the sum falls short of the watchdog time.
+        if t - self.last_rx_t >= self.watchdog_s - 1e-9:
             if not self.tripped:
                 self.tripped = True
+                self.trip_t = t
                 self.trips = (self.trips + 1) & 0xFF
             return True
         return False

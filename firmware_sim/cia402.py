@@ -3,13 +3,16 @@
 CANopen services (CiA 301) come from the `canopen` library's LocalNode (SDO server, NMT
 slave, heartbeat producer, EMCY producer); the drive profile (CiA 402) is here: the
 controlword / statusword state machine, modes 4 (profile torque) and 10 (cyclic synchronous
-torque), fixed PDOs exchanged on SYNC, and the communication watchdogs. The object
-dictionary is in `build_dictionary` and docs/wire.md.
+torque), quick stop after 0x605A, fixed PDOs exchanged on SYNC, EMCY on every fault and
+lost connection, and the communication watchdogs. The object dictionary is in
+`build_dictionary` and docs/wire.md. What happens on the drive (faults, lost SYNC, the end
+of a quick stop) is also kept, in plant time, in `events` for the stand-in process to report.
 
 Torque units on the bus are per mille of the motor's rated torque 0x6076, which the stand-in
 sets to the motor's maximum torque (Table D-1), so 1000 = 88.2 N m on a shoulder.
 """
 
+import collections
 import math
 import struct
 import threading
@@ -44,10 +47,19 @@ EMCY_HEARTBEAT = 0x8130  # life guard or heartbeat error
 EMCY_SYNC = 0x8100  # communication, generic: SYNC lost
 EMCY_OVER_SPEED = 0x8400  # velocity speed controller
 EMCY_EXTERNAL = 0x9000  # external error (an injected drive alarm)
+EMCY_WARNING = 0x4310  # excess temperature drive: the injected `drive-emcy`'s default code
 ERROR_REGISTER = {EMCY_HEARTBEAT: 0x11, EMCY_SYNC: 0x11, EMCY_OVER_SPEED: 0x01,
-                  EMCY_EXTERNAL: 0x01}
+                  EMCY_EXTERNAL: 0x01, EMCY_WARNING: 0x09}
 
 ABORT_VALUE_RANGE = 0x06090030
+# Quick stop option codes 0x605A the stand-in implements (CiA 402; in a torque mode the
+# "slow down ramp" of 1 / 5 is read as the torque demand ramped to zero at 0x6087, CHOSEN):
+#   0 disable drive function: torque off at once, then switch on disabled
+#   1 torque ramped to zero at 0x6087, then switch on disabled   (5: stays in quick stop)
+#   2 braked to rest (QUICK_STOP_GAIN), then switch on disabled  (6: stays in quick stop)
+QUICK_STOP_OPTIONS = (0, 1, 2, 5, 6)
+QUICK_STOP_STAYS = (5, 6)  # these allow Enable operation back from quick stop active
+EVENTS_KEPT = 256  # drive events kept for the stand-in process (oldest dropped)
 RPDO = struct.Struct("<Hh")  # controlword, target torque
 TPDO = struct.Struct("<Hhi")  # statusword, torque actual, position actual
 STOPPED_RAD_S = 0.02  # a quick stop ends when the joint is this slow
@@ -82,7 +94,7 @@ def build_dictionary(node_id: int, rated_torque_mnm: int) -> canopen.ObjectDicti
         (0x6007, "Abort connection option code", INTEGER16, "rw", 3),
         (0x6040, "Controlword", UNSIGNED16, "rw", 0),
         (0x6041, "Statusword", UNSIGNED16, "ro", 0),
-        (0x605A, "Quick stop option code", INTEGER16, "ro", 2),
+        (0x605A, "Quick stop option code", INTEGER16, "rw", 2),
         (0x6060, "Modes of operation", INTEGER8, "rw", 0),
         (0x6061, "Modes of operation display", INTEGER8, "ro", 0),
         (0x6064, "Position actual value", INTEGER32, "ro", 0),
@@ -150,6 +162,8 @@ class Cia402Drive:
         self.torque_slope = 10000
         self.sync_timeout_ms = 100
         self.abort_option = 3
+        self.quick_stop_option = 2
+        self._qs_demand = 0.0  # per mille: the torque ramp of quick stop options 1 and 5
         self.heartbeat_consumer = 0
         self.error_code = 0
         self.error_register = 0
@@ -163,6 +177,9 @@ class Cia402Drive:
         self._comm_lost = set()
         self._hb_silenced = False
         self.syncs = 0
+        # Faults, lost connections, quick stops and their end, each a dict with its plant
+        # time `t`: the stand-in process drains them into its events file (server.py).
+        self.events = collections.deque(maxlen=EVENTS_KEPT)
 
     # -- CAN side -------------------------------------------------------------------------
     def attach(self, network: canopen.Network):
@@ -225,7 +242,8 @@ class Cia402Drive:
                     0x6061: self.mode, 0x6064: _int32(self.position),
                     0x6071: self.target, 0x6072: self.max_torque,
                     0x6077: self._torque_permille(), 0x6087: self.torque_slope,
-                    0x2100: self.sync_timeout_ms, 0x6007: self.abort_option}
+                    0x2100: self.sync_timeout_ms, 0x6007: self.abort_option,
+                    0x605A: self.quick_stop_option}
             if index == 0x1016 and subindex == 1:
                 return self.heartbeat_consumer
             return live.get(index)
@@ -253,6 +271,10 @@ class Cia402Drive:
                 if not 0 <= value <= 3:
                     raise SdoAbortedError(ABORT_VALUE_RANGE)
                 self.abort_option = value
+            elif index == 0x605A:
+                if value not in QUICK_STOP_OPTIONS:
+                    raise SdoAbortedError(ABORT_VALUE_RANGE)
+                self.quick_stop_option = value
             elif index == 0x1016 and subindex == 1:
                 self._consume_heartbeat(value)
 
@@ -276,17 +298,19 @@ class Cia402Drive:
         """The drive's fault relay (wired to an I/O bridge status bit like an NSK's)."""
         return self.state == FAULT
 
-    def _command(self, cw: int):
+    def _command(self, cw: int, cause: str = "controlword"):
         """Apply a controlword (CiA 402 transitions; fault reset on bit 7's rising edge)."""
         rising_reset = bool(cw & 0x80) and not self.controlword & 0x80
         self.controlword = cw
         s = self.state
         if rising_reset:
+            latched = self.error_code
             self.error_code = self.error_register = 0
             self._comm_lost.clear()
             if s == FAULT:
                 self.state = SWITCH_ON_DISABLED
-                self.node.emcy.reset()
+            if s == FAULT or latched:
+                self.node.emcy.reset()  # EMCY 0x0000: no error any more (CiA 301)
             return
         if cw & 0x80:
             return
@@ -295,7 +319,7 @@ class Cia402Drive:
                 self.state = SWITCH_ON_DISABLED
         elif cw & 0x04 == 0:  # quick stop
             if s == ENABLED:
-                self.state = QUICK_STOP
+                self._quick_stop(cause)
             elif s in (READY, SWITCHED_ON):
                 self.state = SWITCH_ON_DISABLED
         elif cw & 0x01 == 0:  # shutdown
@@ -304,9 +328,23 @@ class Cia402Drive:
         elif cw & 0x08 == 0:  # switch on / disable operation
             if s in (READY, ENABLED):
                 self.state = SWITCHED_ON
-        elif s in (READY, SWITCHED_ON):  # switch on + enable operation
-            self.state = ENABLED
+        elif s in (READY, SWITCHED_ON) or (s == QUICK_STOP
+                                           and self.quick_stop_option in QUICK_STOP_STAYS):
+            self.state = ENABLED  # switch on + enable operation; from quick stop: 0x605A 5, 6
             self.demand = 0.0
+
+    def _quick_stop(self, cause: str):
+        """Operation enabled -> quick stop active; 0x605A says how it ends (option 0: at once
+        switch on disabled, no torque)."""
+        option = self.quick_stop_option
+        self._qs_demand = self.torque_actual / self.tau_max * 1000  # option 1's ramp start
+        self.state = SWITCH_ON_DISABLED if option == 0 else QUICK_STOP
+        self._event("can_quick_stop", cause=cause, option=option,
+                    state="switch on disabled" if option == 0 else "quick stop active")
+
+    def _event(self, kind: str, **fields):
+        self.events.append({"event": kind, "node": self.node_id, "joint": self.name,
+                            "t": self.t, **fields})
 
     def fault(self, code: int):
         """Enter Fault (torque off), latch the error code, send EMCY."""
@@ -316,12 +354,28 @@ class Cia402Drive:
             self.state = FAULT
             self.error_code = code
             self.error_register = ERROR_REGISTER.get(code, 0x01)
+            self._event("can_fault", code=code)
+        self.node.emcy.send(code, self.error_register)
+
+    def warn(self, code: int):
+        """An EMCY without a change of state (a warning: the drive runs on); 0x603F latches it
+        until a fault reset."""
+        with self._lock:
+            self.error_code = code
+            self.error_register = ERROR_REGISTER.get(code, 0x01)
+            self._event("can_emcy", code=code)
         self.node.emcy.send(code, self.error_register)
 
     def _communication_lost(self, code: int):
         """0x6007's reaction to a lost SYNC or heartbeat: 1 fault, 2 disable voltage,
         3 quick stop (0: none). The EMCY goes out in every case."""
         self._comm_lost.add(code)
+        what = "can_sync_lost" if code == EMCY_SYNC else "can_heartbeat_lost"
+        if code == EMCY_SYNC:
+            self._event(what, code=code, last_sync_t=self.last_sync_t,
+                        timeout_s=self.sync_timeout_ms / 1000, abort_option=self.abort_option)
+        else:  # the heartbeat is watched on the wall clock: no plant time to give
+            self._event(what, code=code, abort_option=self.abort_option)
         if self.abort_option == 1:
             self.fault(code)
             return
@@ -330,7 +384,7 @@ class Cia402Drive:
         if self.abort_option == 2 and self.state in (READY, SWITCHED_ON, ENABLED):
             self.state = SWITCH_ON_DISABLED
         elif self.abort_option == 3:
-            self._command(0x02)
+            self._command(0x02, cause=what)
         self.node.emcy.send(code, self.error_register)
 
     # -- plant side -----------------------------------------------------------------------
@@ -345,6 +399,8 @@ class Cia402Drive:
                 self.demand = float(max(-self.max_torque, min(self.max_torque, self.target)))
             if self.state == ENABLED and self.mode in SUPPORTED_MODES:
                 tau = self.demand / 1000 * self.tau_max
+            elif self.state == QUICK_STOP and self.quick_stop_option in (1, 5):
+                tau = self._qs_demand / 1000 * self.tau_max  # ramping down to zero
             elif self.state == QUICK_STOP:
                 tau = -QUICK_STOP_GAIN * self.tau_max / self.qd_max * self.qd  # brake to rest
             else:
@@ -367,8 +423,8 @@ class Cia402Drive:
                 target = max(-self.max_torque, min(self.max_torque, self.target))
                 step = self.torque_slope * dt
                 self.demand += max(-step, min(step, target - self.demand))
-            if self.state == QUICK_STOP and abs(qd) < STOPPED_RAD_S:
-                self.state = SWITCH_ON_DISABLED  # quick stop option 2: then disabled
+            if self.state == QUICK_STOP:
+                self._quick_stopping(qd, dt)
             if abs(qd) > self.qd_max and self.state != FAULT:
                 emcy.append(EMCY_OVER_SPEED)
             self._inject(t)
@@ -392,6 +448,23 @@ class Cia402Drive:
             self.node.nmt.start_heartbeat(self.node.sdo[0x1017].raw)
         if self.faults.fire_once("drive-alarm", t, self.name):
             self.fault(EMCY_EXTERNAL)
+        for f in self.faults.fire_once("drive-emcy", t, self.name):
+            self.warn(int(f.value))
+
+    def _quick_stopping(self, qd: float, dt: float):
+        """One plant step of quick stop active: option 1 / 5 ramp the torque to zero at
+        0x6087, 2 / 6 brake until the joint is below STOPPED_RAD_S; 1 and 2 then go to switch
+        on disabled, 5 and 6 stay (with no torque once stopped)."""
+        option = self.quick_stop_option
+        if option in (1, 5):
+            step = self.torque_slope * dt
+            self._qs_demand -= max(-step, min(step, self._qs_demand))
+            done = self._qs_demand == 0.0
+        else:
+            done = abs(qd) < STOPPED_RAD_S
+        if done and option not in QUICK_STOP_STAYS:
+            self.state = SWITCH_ON_DISABLED
+            self._event("can_quick_stop_done", state="switch on disabled", qd=qd)
 
 
 def _int32(value: int) -> int:

@@ -6,6 +6,7 @@ start of the run; no duration: until the end of the run), for example
     chain-garbage@0.5+0.2        random bytes instead of the drive chain's answers
     bridge-corrupt@1.0+0.01:up   frames to the host corrupted for 10 ms
     drive-alarm@2.0:left2        the Left elbow's drive raises an alarm
+    drive-emcy@1.0:right2=0x4310 the Right elbow's CiA-402 drive sends a warning EMCY
     encoder-glitch@1.5:right1=800  the Right shoulder's counter slips by 800 counts
 
 Each part of the stand-in asks `FaultPlan.active(kind, t, target)` at its own time.
@@ -20,6 +21,9 @@ FAULT_KINDS = {
     "bridge-corrupt": ("I/O bridge frames corrupted (one byte flipped)", "up | down", 0),
     "bridge-drop": ("I/O bridge frames lost", "up | down", 0),
     "drive-alarm": ("a drive raises its alarm once, at AT", "joint: left1 .. right2", 0),
+    # 0x4310 excess temperature drive (CiA 402); an NSK joint has no EMCY and ignores it.
+    "drive-emcy": ("a CiA-402 drive sends an EMCY with code VALUE once, at AT, and runs on "
+                   "(a warning: 0x603F latches it, the state stays)", "joint", 0x4310),
     "heartbeat-loss": ("a CAN drive stops its heartbeat and stops hearing the host's",
                        "joint", 0),
     "encoder-glitch": ("a joint's position count jumps by VALUE counts", "joint", 1000),
@@ -69,7 +73,7 @@ class Fault:
 def _targets(kind: str) -> set[str]:
     if kind.startswith("bridge-"):
         return {"up", "down"}
-    if kind in ("drive-alarm", "heartbeat-loss", "encoder-glitch"):
+    if kind in ("drive-alarm", "drive-emcy", "heartbeat-loss", "encoder-glitch"):
         return set(JOINT_NAMES)
     if kind == "adc-saturation":
         return {str(c) for c in range(8)}
@@ -96,9 +100,17 @@ def parse_fault(text: str) -> Fault:
     try:
         default = FAULT_KINDS[kind][2] if kind in FAULT_KINDS else 0
         return Fault(kind, float(rest), None if duration is None else float(duration),
-                     target, default if value is None else float(value))
+                     target, default if value is None else _number(value))
     except ValueError as exc:
         raise ValueError(f"fault {text!r}: {exc}") from None
+
+
+def _number(text: str) -> float:
+    """A fault's VALUE: a float, or an integer in any Python base (an EMCY code 0x4310)."""
+    try:
+        return float(text)
+    except ValueError:
+        return float(int(text, 0))
 
 
 @dataclass

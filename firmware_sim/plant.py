@@ -294,6 +294,17 @@ def advance_kernel(plant, tau_cmd, h, n_sub, hist):
         qdd[a, 0], qdd[a, 1] = d[2], d[3]
 
 
+@njit(cache=True, error_model="numpy")
+def ee_positions_kernel(plant, out):
+    """Both end-effectors' common-frame positions (out[arm] = x, y; m) from the plant's
+    record: one compiled call, for ground truth every tick."""
+    r = plant[0]
+    P, place, q = r.P, r.place, r.q
+    for a in range(2):
+        out[a, 0], out[a, 1] = point_on_link2(P[a], place[a, 0], place[a, 1], place[a, 2],
+                                              q[a, 0], q[a, 1], P[a, P_L2])
+
+
 class DualArmPlant:
     """Both arms' true dynamics; stepped by the stand-in's I/O board once per control tick."""
 
@@ -350,6 +361,11 @@ class DualArmPlant:
         p, pl = self._P[arm], self._place[arm]
         return np.array(point_on_link2(p, pl[0], pl[1], pl[2], self.q[arm, 0], self.q[arm, 1],
                                        p[P_L2]))
+
+    def ee_positions_into(self, out: np.ndarray) -> np.ndarray:
+        """Both end-effector positions into out (2 x 2, m; row = arm), as ee_position."""
+        ee_positions_kernel(self.record, out)
+        return out
 
     def base_pose(self, arm: int) -> tuple[float, float, float]:
         """(x, y, angle) of an arm's base in the common frame."""

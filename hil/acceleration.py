@@ -28,13 +28,23 @@ observer sees its perturbation one tick ahead. See docs/estimation.md.
 import numpy as np
 from numba import njit
 
+from hil.control.packed import field, pack, starts
 from hil.filters import biquad_step, butterworth2
+
+# The second difference's arrays, one buffer (hil.control.packed: one argument, not five).
+SD_FIELDS = (("q1", (2, 2)), ("q2", (2, 2)), ("filt_state", (4, 4)), ("qd", (2, 2)),
+             ("qdd", (2, 2)))
+_SD_Q1, _SD_Q2, _SD_FILT, _SD_QD, _SD_QDD = starts(SD_FIELDS)
 
 
 @njit(cache=True, error_model="numpy")
-def second_difference_kernel(q, q1, q2, n_seen, period, filt, filt_state, qd, qdd):
-    """qd, qdd from q and the two previous samples q1, q2 (updated in place); until there
-    are three samples the missing ones are taken equal to the first (zero rates)."""
+def second_difference_kernel(q, state, n_seen, period, filt):
+    """qd, qdd from q and the two previous samples q1, q2 (the fields of `state`, SD_FIELDS,
+    updated in place); until there are three samples the missing ones are taken equal to
+    the first (zero rates)."""
+    q1, q2 = field(state, _SD_Q1, (2, 2)), field(state, _SD_Q2, (2, 2))
+    filt_state = field(state, _SD_FILT, (4, 4))
+    qd, qdd = field(state, _SD_QD, (2, 2)), field(state, _SD_QDD, (2, 2))
     for a in range(2):
         for j in range(2):
             if n_seen == 0:
@@ -62,17 +72,15 @@ class SecondDifference:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         self.period_s = float(period_s)
         self.filt = np.array(butterworth2(filter_hz, period_s)) if filter_hz else np.zeros(0)
-        self.filt_state = np.zeros((4, 4))
-        self._q1 = np.zeros((2, 2))
-        self._q2 = np.zeros((2, 2))
+        # qd, qdd, filt_state and the previous samples are views of one buffer.
+        self._state, views = pack(SD_FIELDS, {})
+        self._q1, self._q2 = views["q1"], views["q2"]
+        self.filt_state, self.qd, self.qdd = views["filt_state"], views["qd"], views["qdd"]
         self._seen = 0
-        self.qd = np.zeros((2, 2))
-        self.qdd = np.zeros((2, 2))
 
     def update(self, q, accel=None, tau_applied=None):
         """Feed the measured angles of this tick (rad); the other readings are not used."""
-        second_difference_kernel(q, self._q1, self._q2, self._seen, self.period_s, self.filt,
-                                 self.filt_state, self.qd, self.qdd)
+        second_difference_kernel(q, self._state, self._seen, self.period_s, self.filt)
         self._seen = min(self._seen + 1, 2)
 
 

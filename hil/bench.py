@@ -8,7 +8,9 @@
   windows of Debian's `cyclictest` at the same period and priority, so that the machine's
   noise lands on both; the ratio of the two p99s;
 * the highest loop rate (1, 2, 4 ... kHz, short windows, a `hil sim` at the same period)
-  with under 0.1 % missed ticks (late or overrun);
+  with under 0.1 % missed ticks (late, overrun, or a deadline skipped after a stall), with
+  the stale-frame share beside it (ticks that used the tick before's bridge frame again:
+  the link's miss, not the loop's);
 * the lockstep simulation speed of the full stack with the plant at its default rate, as a
   multiple of real time, through the loop as `run_setup` runs it and bare (read, step,
   write), with where a lockstep tick's time goes.
@@ -280,7 +282,9 @@ def realtime_probe() -> dict:
 
 def free_loop_window(io, seconds: float, period_s: float, realtime) -> dict:
     """One paced run of the full stack on `io` (the loop configures it first); per-tick
-    lateness and compute (us) and the late / overrun counts, from the loop's own trace."""
+    lateness and compute (us), the late / overrun / skipped counts (the loop's misses) and
+    the stale frames (the link's: a tick that used the tick before's bridge frame again),
+    from the loop's own trace."""
     ticks = max(1, round(seconds / period_s))
     config = LoopConfig(period_s=period_s, paced=True, duration_s=ticks * period_s,
                         ring_capacity=ticks + 64, capture_rows=2, realtime=realtime)
@@ -295,12 +299,50 @@ def free_loop_window(io, seconds: float, period_s: float, realtime) -> dict:
     finally:
         loop.close(unlink=True)
     flags = records[:, columns.index("flags")].astype(np.int64)
+    late_or_over = int(np.count_nonzero(flags & (FLAG_LATE | FLAG_OVERRUN)))
+    skipped = _skipped(records, columns, result)
     return {"state": result.state, "fault": result.fault_reason, "ticks": len(records),
             "lateness": records[:, columns.index("lateness_us")],
             "compute": records[:, columns.index("compute_us")],
             "late": int(np.count_nonzero(flags & FLAG_LATE)),
             "overruns": int(np.count_nonzero(flags & FLAG_OVERRUN)),
-            "missed": int(np.count_nonzero(flags & (FLAG_LATE | FLAG_OVERRUN)))}
+            "skipped": skipped,
+            # A skipped deadline is a tick that never ran: missed, like a late or overrun one.
+            "missed": late_or_over + skipped,
+            "stale_frames": _stale_frames(records, columns),
+            "bridge": _bridge_stats(io)}
+
+
+def _skipped(records, columns, result) -> int:
+    """Deadlines the loop skipped after a stall: the cumulative `loop.skipped` of the last
+    record; 0 from a loop that runs missed ticks back to back instead (no such column)."""
+    if "loop.skipped" in columns and len(records):
+        return int(records[-1, columns.index("loop.skipped")])
+    return int(getattr(result, "skipped", 0) or 0)
+
+
+def _stale_frames(records, columns) -> int:
+    """Ticks of this window that used the tick before's frame again: the growth of the
+    cumulative `rig.stale_frames` (it counts from the I/O's opening), or, from a loop that
+    does not publish it, the ticks whose `rig.seq` repeats the tick before's."""
+    if len(records) < 2:
+        return 0
+    if "rig.stale_frames" in columns:
+        col = records[:, columns.index("rig.stale_frames")]
+        return int(col[-1] - col[0])
+    seq = records[:, columns.index("rig.seq")]
+    return int(np.count_nonzero(np.diff(seq) == 0))
+
+
+def _bridge_stats(io) -> dict:
+    """The I/O bridge driver's counters (cumulative since it was opened): exchanges whose
+    answer missed the budget, and of those the answers taken at the next read."""
+    stats = getattr(getattr(io, "board", None), "stats", {})
+    return {k: int(stats.get(k, 0)) for k in ("sent", "missed", "late_taken", "late")}
+
+
+def _bridge_delta(after: dict, before: dict) -> dict:
+    return {k: after[k] - before.get(k, 0) for k in after}
 
 
 def open_sim(period_s: float, realtime):
@@ -316,7 +358,9 @@ def open_sim(period_s: float, realtime):
         if realtime is not None:
             os.sched_setscheduler(sim.proc.pid, os.SCHED_FIFO, os.sched_param(PRIORITY))
         rig = RigDescription.from_dict(sim.connection["rig"])
-        return sim, open_rig_io(rig, sim.connection)
+        # The loop's period: a tick waits for the bridge's answer at most half of it, and
+        # takes an answer that missed that at the next tick's read (drivers.bridge).
+        return sim, open_rig_io(rig, sim.connection, period_s=period_s)
     except BaseException:
         sim.stop()
         raise
@@ -326,7 +370,8 @@ def lateness_windows(windows: int, seconds: float, realtime, with_cyclictest: bo
     """Loop windows and cyclictest windows at 1 kHz, alternating, against one `hil sim`."""
     sim, io = open_sim(PERIOD_S, realtime)
     lateness, compute, rows, floor = [], [], [], []
-    late = overruns = 0
+    late = overruns = skipped = stale = ticks = 0
+    bridge_start = _bridge_stats(io)
     try:
         for w in range(windows):
             r = free_loop_window(io, seconds, PERIOD_S, realtime)
@@ -334,10 +379,15 @@ def lateness_windows(windows: int, seconds: float, realtime, with_cyclictest: bo
             compute.append(r["compute"])
             late += r["late"]
             overruns += r["overruns"]
+            skipped += r["skipped"]
+            stale += r["stale_frames"]
+            ticks += r["ticks"]
             rows.append({"kind": "loop", "window": w, "state": r["state"], "fault": r["fault"],
-                         **_p(summary(r["lateness"]))})
+                         **_p(summary(r["lateness"])), "skipped": r["skipped"],
+                         "stale_frames": r["stale_frames"]})
             log(f"loop window {w + 1}/{windows}: {r['ticks']} ticks, lateness p99 "
-                f"{rows[-1]['p99']:.1f} us, {r['overruns']} overruns, {r['state']}")
+                f"{rows[-1]['p99']:.1f} us, {r['overruns']} overruns, {r['skipped']} skipped, "
+                f"{r['stale_frames']} stale frames, {r['state']}")
             if with_cyclictest:
                 samples = cyclictest.run(PERIOD_S, seconds,
                                          PRIORITY if realtime is not None else None)
@@ -349,11 +399,19 @@ def lateness_windows(windows: int, seconds: float, realtime, with_cyclictest: bo
         sim.stop()
     out = {"lateness_us": _p(summary(np.concatenate(lateness))),
            "loop_compute_us": _p(summary(np.concatenate(compute))),
-           "late_ticks": late, "overruns": overruns, "windows": rows,
+           "late_ticks": late, "overruns": overruns, "skipped": skipped,
+           "stale_frames": stale, "stale_share": stale / max(1, ticks),
+           "bridge": _bridge_delta(_bridge_stats(io), bridge_start), "windows": rows,
            "cyclictest_us": _p(summary(np.concatenate(floor))) if floor else None}
     if floor:
         out["lateness_p99_over_cyclictest_p99"] = (out["lateness_us"]["p99"]
                                                    / max(out["cyclictest_us"]["p99"], 1.0))
+        # The machine's own floor for the missed-tick share: cyclictest's wake-ups later than
+        # the loop's lateness tolerance (T/10), against the loop's late ticks in these windows.
+        samples = np.concatenate(floor)
+        out["cyclictest_late_share"] = float(np.count_nonzero(samples > PERIOD_S / 10 * 1e6)
+                                             / max(1, len(samples)))
+        out["loop_late_share"] = late / max(1, ticks)
     return out
 
 
@@ -373,8 +431,10 @@ def max_rate(seconds: float, realtime) -> dict:
             row = rate_window(rate, seconds, realtime)
             row["attempt"] = attempt
             rows.append(row)
-            log(f"{rate} Hz, window {attempt}: {row['missed']} of {row['ticks']} ticks missed "
-                f"({row['missed_share']:.2%}), {row['state']}")
+            log(f"{rate} Hz, window {attempt}: {row['missed']} of {row['deadlines']} ticks "
+                f"missed ({row['missed_share']:.2%}: {row['late']} late, {row['overruns']} "
+                f"overruns, {row['skipped']} skipped); {row['stale_frames']} stale frames "
+                f"({row['stale_share']:.2%}), {row['state']}")
             if row["sustained"]:
                 break
         if not row["sustained"]:
@@ -387,14 +447,22 @@ def rate_window(rate: int, seconds: float, realtime) -> dict:
     period = 1.0 / rate
     sim, io = open_sim(period, realtime)
     try:
+        before = _bridge_stats(io)
         r = free_loop_window(io, seconds, period, realtime)
     finally:
         io.close()
         sim.stop()
-    share = r["missed"] / max(1, r["ticks"])
+    # The deadlines of the window: the ticks run and those skipped. Missed ticks are the
+    # loop's (late, overrun, skipped); stale frames are the link's and reported beside them.
+    deadlines = r["ticks"] + r["skipped"]
+    share = r["missed"] / max(1, deadlines)
     return {"rate_hz": rate, "ticks": r["ticks"], "late": r["late"], "overruns": r["overruns"],
+            "skipped": r["skipped"], "deadlines": deadlines,
             "missed": r["missed"], "missed_share": share, "state": r["state"],
-            "sustained": share < MISSED_LIMIT and r["state"] == "done",
+            "fault": r["fault"], "sustained": share < MISSED_LIMIT and r["state"] == "done",
+            "stale_frames": r["stale_frames"],
+            "stale_share": r["stale_frames"] / max(1, r["ticks"]),
+            "bridge": _bridge_delta(r["bridge"], before),
             "lateness_p99_us": round(float(np.percentile(r["lateness"], 99)), 1),
             "compute_p99_us": round(float(np.percentile(r["compute"], 99)), 1)}
 
@@ -472,6 +540,10 @@ def targets(r: dict) -> dict:
     ratio = r.get("lateness_p99_over_cyclictest_p99")
     out["lateness_p99_over_cyclictest_p99"] = {"limit": 1.2, "value": ratio,
                                                "met": None if ratio is None else ratio <= 1.2}
+    # The loop must sustain at least the control rate (1 kHz) with < MISSED_LIMIT missed.
+    best = r.get("max_rate_hz")
+    out["max_rate_hz"] = {"limit": RATES_HZ[0], "value": best,
+                          "met": best is not None and best >= RATES_HZ[0]}
     return out
 
 
@@ -502,14 +574,25 @@ def table(r: dict) -> str:
             continue
         lines.append(f"  {name:<16}p50 {s['p50']:7.1f}  p99 {s['p99']:7.1f}  p99.9 "
                      f"{s['p99_9']:8.1f}  max {s['max']:8.1f} us  ({s['n']} samples)")
-    lines.append(f"  late ticks {r['late_ticks']}, overruns {r['overruns']}")
-    lines += ["", f"highest rate with < {MISSED_LIMIT:.1%} missed ticks: "
+    if r.get("cyclictest_late_share") is not None:
+        lines.append(f"  beyond T/10: {r['loop_late_share']:.2%} of the loop's ticks, "
+                     f"{r['cyclictest_late_share']:.2%} of cyclictest's wake-ups")
+    lines.append(f"  late ticks {r['late_ticks']}, overruns {r['overruns']}, deadlines "
+                 f"skipped {r.get('skipped', 0)} (the loop's misses); stale frames "
+                 f"{r.get('stale_frames', 0)} ({r.get('stale_share', 0.0):.2%} of ticks: the "
+                 f"bridge's answer missed its budget and the next read)")
+    lines += ["", f"highest rate with < {MISSED_LIMIT:.1%} missed ticks (late, overrun or "
+              f"skipped; stale frames are the link's, beside them): "
               f"{r['max_rate_hz'] or 'none'} Hz"]
     for row in r["rates"]:
         lines.append(f"  {row['rate_hz']:>6} Hz ({row['attempt']}): {row['ticks']:>6} ticks, "
-                     f"{row['late']} late, {row['overruns']} overruns "
-                     f"({row['missed_share']:.2%}), lateness p99 {row['lateness_p99_us']} us, "
-                     f"compute p99 {row['compute_p99_us']} us")
+                     f"{row['late']} late, {row['overruns']} overruns, "
+                     f"{row.get('skipped', 0)} skipped ({row['missed_share']:.2%}); "
+                     f"{row.get('stale_frames', 0)} stale ({row.get('stale_share', 0.0):.2%}); "
+                     f"lateness p99 {row['lateness_p99_us']} us, "
+                     f"compute p99 {row['compute_p99_us']} us"
+                     + ("" if row["state"] == "done" else f"; {row['state']}: "
+                        f"{row.get('fault', '')}"))
     b = r["sim_breakdown_us"]
     lines += ["", f"lockstep, full stack, plant at 10 kHz: {r['sim_speed_x']:.1f} x real time "
               f"through the loop, {r['sim_speed_bare_x']:.1f} x bare ({r['sim_ticks']} ticks)",

@@ -35,7 +35,7 @@ def butterworth2(cutoff_hz: float, period_s: float) -> tuple[float, float, float
     return b1, 2.0 * b1, b1, 2.0 * (k * k - 1.0) / d, (1.0 - math.sqrt(2.0) * k + k * k) / d
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def biquad_step(coef, state, x):
     """One sample through eq. 3-3; coef = (b1, b2, b3, a2, a3), state updated in place."""
     y = (coef[0] * x + coef[1] * state[S_X1] + coef[2] * state[S_X2]

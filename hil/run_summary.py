@@ -173,6 +173,9 @@ def run_line(setup: Setup, summary: dict, traces: dict, expectations: list, trac
         "period_s": setup.period_s,
         "late_ticks": int(np.count_nonzero(flags & FLAG_LATE)),
         "overruns": int(np.count_nonzero(flags & FLAG_OVERRUN)),
+        # Deadlines the loop skipped after late ticks (0 in lockstep and old traces).
+        "skipped_deadlines": (int(trace["loop.skipped"][-1])
+                              if len(trace) and "loop.skipped" in trace.columns else 0),
         "compute_us": percentiles(trace["compute_us"] if len(trace) else []),
         "lateness_us": percentiles(trace["lateness_us"] if len(trace) else []),
         "saturated_ticks": summary["saturated_ticks"],

@@ -286,8 +286,8 @@ def _format(line: dict) -> str:
              f"{s['saturated_ticks']} ticks",
              f"{line['status']}: {line['mode']}{' paced' if line['paced'] else ''}, "
              f"{line['ticks']} loop ticks, {line['late_ticks']} late, {line['overruns']} "
-             f"overruns; compute p50/p99/max {_us(line['compute_us'])} us; trace "
-             f"{line['trace_file']}"]
+             f"overruns, {line['skipped_deadlines']} deadlines skipped; compute p50/p99/max "
+             f"{_us(line['compute_us'])} us; trace {line['trace_file']}"]
     if s["fault"]:
         lines.append(f"FAULT at {s['fault']['t_s']:.3f} s: {s['fault']['reason']} "
                      f"({s['fault']['detail']})")
@@ -332,8 +332,10 @@ def parse_rig(text: str | None) -> tuple[str, dict | None]:
 
 
 def sim_args_for(setup: Setup) -> tuple:
-    """`hil sim` arguments giving the stand-in process the setup's seed, noise and friction."""
-    args = ["--seed", str(setup.seed), "--period", "0.001"]
+    """`hil sim` arguments giving the stand-in process the setup's seed, noise, friction and
+    anti-aliasing resistor."""
+    args = ["--seed", str(setup.seed), "--period", "0.001",
+            "--antialias-r-ohm", f"{setup.plant.antialias_r_ohm:.9g}"]
     if not setup.noise:
         args.append("--no-noise")
     if not setup.plant.friction:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hil import safety_kernels as sk
 from hil.collision import LinkGeometry, arm_clearance, obstacle_clearance
 
 FAULT_REASONS = (
@@ -32,6 +33,7 @@ FAULT_REASONS = (
     "sensor_invalid",  # a joint angle that is not finite
 )
 ADC_RAILS = (-32768, 32767)  # the 16-bit ADC's codes at negative / positive full scale
+ARM_NAMES = ("left", "right")
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,11 @@ class SafetyLimits:
     obstacle_fault: bool = False
     min_obstacle_clearance_m: float = 0.0
     max_lost_frames: int = 5  # consecutive ticks without a fresh frame
+    # ... and, when the measurement says how old its frame is (a bridge whose exchange waits
+    # only a budget: one repeated frame per tick of a slow answer), that frame this old (s).
+    # 0.1 s passes this VM's ~25 ms stalls of the stand-in process or the pty's kernel
+    # worker, as five 20 ms reply timeouts did before the budget; a real rig at 1 kHz: 20 ms.
+    max_stale_s: float = 0.1
     # This VM loses the CPU for up to ~25 ms: 100 ms does not trip in tests. A real rig at
     # 1 kHz should use 20 ms (libfranka stops after 20 lost 1 ms cycles).
     max_late_ms: float = 100.0
@@ -61,8 +68,12 @@ class SafetyMonitor:
     """Per-tick checks; `check` clamps the command in place and returns a fault or None."""
 
     def __init__(self, limits: SafetyLimits, bases: np.ndarray, obstacles=None,
-                 parent_pid: int | None = None):
+                 parent_pid: int | None = None, rig_checks: bool = True):
+        """rig_checks False: the measurement's own checks (RigChecks) are left to the caller,
+        as the loop runs them for every controller before `step` (twice a tick is 2 us for
+        nothing)."""
         self.limits = limits
+        self._workspace = np.array(limits.workspace, dtype=np.float64)
         self._tau_max = np.array(limits.torque_nm, dtype=np.float64)
         self._qd_max = np.array(limits.qd_max, dtype=np.float64)
         self._q_min = np.array(limits.q_min, dtype=np.float64)
@@ -74,7 +85,7 @@ class SafetyMonitor:
         self._clear = np.zeros(len(self._obstacles))
         self._seg = np.zeros((4, 4))
         self._parent = parent_pid
-        self.rig = RigChecks(limits)
+        self.rig = RigChecks(limits) if rig_checks else None
         self._late_since = None
         self.clamped = 0  # ticks where the command was clamped
         self.arm_clearance_m = math.inf
@@ -87,34 +98,29 @@ class SafetyMonitor:
         m: drivers Measurement; qd: joint velocities (rad/s); ee: end-effector positions
         (2 x 2, m, common frame); t: time (s); missed: this tick missed its deadline.
         """
-        if not np.all(np.isfinite(tau)):
+        clamped = sk.clamp_command(tau, self._tau_max)
+        if clamped < 0:
             return "nan_in_command", f"tau = {tau.tolist()}"
-        if np.any(np.abs(tau) > self._tau_max):
-            self.clamped += 1
-            np.clip(tau, -self._tau_max, self._tau_max, out=tau)
+        self.clamped += clamped
         fault = (self._check_inputs(m) or self._check_motion(m.q, qd, ee)
                  or self._check_timing(t, missed))
         return fault
 
     def _check_inputs(self, m):
-        return self.rig.check(m)
+        return None if self.rig is None else self.rig.check(m)
 
     def _check_motion(self, q, qd, ee):
-        over = np.abs(qd) > self._qd_max
-        if over.any():
-            a, j = np.argwhere(over)[0]
-            return "joint_velocity", (f"{('left', 'right')[a]} joint {j + 1}: "
+        code, a, j = sk.motion_fault(q, qd, ee, self._qd_max, self._q_min, self._q_max,
+                                     self._workspace)
+        if code == sk.JOINT_VELOCITY:
+            return "joint_velocity", (f"{ARM_NAMES[a]} joint {j + 1}: "
                                       f"{qd[a, j]:.2f} rad/s beyond {self._qd_max[a, j]:.2f}")
-        out = (q < self._q_min) | (q > self._q_max)
-        if out.any():
-            a, j = np.argwhere(out)[0]
-            return "joint_limit", (f"{('left', 'right')[a]} joint {j + 1}: q = {q[a, j]:.3f} "
+        if code == sk.JOINT_LIMIT:
+            return "joint_limit", (f"{ARM_NAMES[a]} joint {j + 1}: q = {q[a, j]:.3f} "
                                    f"rad outside [{self._q_min[a, j]}, {self._q_max[a, j]}]")
-        x0, x1, y0, y1 = self.limits.workspace
-        for a in range(2):
-            if not (x0 <= ee[a, 0] <= x1 and y0 <= ee[a, 1] <= y1):
-                return "workspace", (f"{('left', 'right')[a]} end-effector at "
-                                     f"({ee[a, 0]:.3f}, {ee[a, 1]:.3f}) m")
+        if code == sk.WORKSPACE:
+            return "workspace", (f"{ARM_NAMES[a]} end-effector at "
+                                 f"({ee[a, 0]:.3f}, {ee[a, 1]:.3f}) m")
         self.arm_clearance_m = arm_clearance(self._g, self._bases, q, self._seg)
         if self.arm_clearance_m < self.limits.min_arm_clearance_m:
             return "arm_collision", f"links {self.arm_clearance_m * 1000:.1f} mm apart"
@@ -162,27 +168,68 @@ class RigChecks:
         # frames with a board (or when the caller judges the measurement alone: io=None).
         self._check_seq = io is None or hasattr(io, "board")
         rig = getattr(io, "rig", None)
-        self._adc = sorted({a.adc_channel for a in getattr(rig, "accels", ())})
+        self._adc = np.array(sorted({a.adc_channel for a in getattr(rig, "accels", ())}),
+                             dtype=np.int64)
         can = getattr(io, "cia402", None)
         self._can = can if hasattr(can, "last_heartbeat") else None
+        # (arm, joint index) -> node id of the joints on CiA-402 drives: a drive alarm there
+        # names the drive's latest EMCY code.
+        self._can_axes = {} if can is None or rig is None else {
+            (ARM_NAMES.index(j.arm), j.joint - 1): j.axis for j in rig.joints
+            if j.drive == "cia402"}
+        self._kind = None  # the measurement type last seen, and whether it is all arrays
+        self._arrays = False
 
     def check(self, m) -> tuple[str, str] | None:
-        """(reason, detail) of the first failed check on measurement m, or None."""
-        en = getattr(m, "enabled", None)
-        if en is not None and not en.all():
-            arm = "left" if not en[0] else "right"
-            return "estop", f"{arm} enable input open"
-        alarm = getattr(m, "drive_alarm", None)
-        if alarm is not None and alarm.any():
-            a, j = np.argwhere(alarm)[0]
-            return "drive_alarm", f"{('left', 'right')[a]} joint {j + 1} alarm output set"
+        """(reason, detail) of the first failed check on measurement m, or None.
+
+        A drivers.rig_io.Measurement (every field an array of its shape) is judged by one
+        compiled call (hil.safety_kernels), in the order below; another measurement object
+        by the same checks on whatever fields it has."""
+        if self._all_arrays(m):
+            code, a, j = sk.measurement_fault(m.enabled, m.drive_alarm, m.q)
+            if code == sk.ENABLE_OPEN:
+                return "estop", f"{ARM_NAMES[a]} enable input open"
+            if code == sk.DRIVE_ALARM:
+                return "drive_alarm", self._alarm_detail(a, j)
+            invalid = code == sk.ANGLE_NOT_FINITE
+        else:
+            en = getattr(m, "enabled", None)
+            if en is not None and not en.all():
+                return "estop", f"{ARM_NAMES[int(np.argmin(en))]} enable input open"
+            alarm = getattr(m, "drive_alarm", None)
+            if alarm is not None and alarm.any():
+                a, j = np.argwhere(alarm)[0]
+                return "drive_alarm", self._alarm_detail(a, j)
+            q = getattr(m, "q", None)
+            invalid = q is not None and not np.isfinite(q).all()
         fault = self._check_frames(m) or self._check_can() or self._check_adc()
         if fault is not None:
             return fault
-        q = getattr(m, "q", None)
-        if q is not None and not np.isfinite(q).all():
+        if invalid:
             return "sensor_invalid", "joint angle is not finite"
         return None
+
+    def _all_arrays(self, m) -> bool:
+        """Whether m's enabled, drive_alarm and q are arrays of (2,), (2, 2), (2, 2); decided
+        once per measurement type."""
+        kind = type(m)
+        if kind is not self._kind:
+            self._kind = kind
+            en, alarm, q = (getattr(m, n, None) for n in ("enabled", "drive_alarm", "q"))
+            self._arrays = (all(isinstance(x, np.ndarray) for x in (en, alarm, q))
+                            and en.shape == (2,) and alarm.shape == q.shape == (2, 2))
+        return self._arrays
+
+    def _alarm_detail(self, a, j) -> str:
+        # "alarm output set" stays in the words: hil.run_summary.fault_of matches them.
+        detail = f"{ARM_NAMES[a]} joint {j + 1} alarm output set"
+        node = self._can_axes.get((int(a), int(j)))
+        if node is not None:
+            fb = self._io.cia402.feedback.get(node)
+            if fb is not None and fb.emcy_code:
+                detail += f" (EMCY 0x{fb.emcy_code:04X})"
+        return detail
 
     def _check_frames(self, m):
         seq = getattr(m, "seq", None) if self._check_seq else None
@@ -192,7 +239,12 @@ class RigChecks:
             self._stale_ticks = 0
         self._last_seq = seq
         if self._stale_ticks >= self.limits.max_lost_frames:
-            return "sensor_stale", f"no fresh frame for {self._stale_ticks} ticks"
+            age = getattr(m, "frame_age_s", None)
+            if age is None:
+                return "sensor_stale", f"no fresh frame for {self._stale_ticks} ticks"
+            if age >= self.limits.max_stale_s:
+                return "sensor_stale", (f"no fresh frame for {self._stale_ticks} ticks "
+                                        f"({age * 1000:.0f} ms)")
         lost = getattr(m, "lost_frames", None)
         if lost is not None:
             if self._last_lost is not None and lost > self._last_lost:
@@ -219,19 +271,20 @@ class RigChecks:
         return None
 
     def _check_adc(self):
-        frame = getattr(self._io, "frame", None) if self._adc else None
+        frame = getattr(self._io, "frame", None) if len(self._adc) else None
         if frame is None:
             return None
-        for ch in self._adc:
-            if int(frame.adc[ch]) in ADC_RAILS:
-                return "sensor_saturated", f"ADC channel {ch} at full scale ({frame.adc[ch]})"
+        ch = sk.adc_at_rail(frame.adc, self._adc, *ADC_RAILS)
+        if ch >= 0:
+            return "sensor_saturated", f"ADC channel {ch} at full scale ({frame.adc[ch]})"
         return None
 
 
 class DeadlineCheck:
     """Lost cycles: a fault once a tick starts more than `max_late_ms` after its deadline,
     i.e. the loop is that many periods behind (libfranka stops after 20 lost 1 ms cycles:
-    20 ms). The loop runs missed ticks back to back, so a short stall catches up and passes."""
+    20 ms). The loop skips the deadlines a late tick passed (hil.loop.timing.Pacer), so a
+    short stall is one late tick and passes."""
 
     def __init__(self, max_late_ms: float | None):
         self.max_ns = None if max_late_ms is None else max_late_ms * 1e6

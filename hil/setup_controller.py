@@ -245,8 +245,7 @@ class PlantTruth:
         self._plant = standin.plant
 
     def __call__(self, out: np.ndarray):
-        for a in range(2):
-            out[a] = self._plant.ee_position(a)
+        self._plant.ee_positions_into(out)
 
 
 def home_pose(rig: RigDescription) -> np.ndarray:
@@ -285,9 +284,12 @@ class SetupController:
     def _safety(self) -> SafetyMonitor:
         # hil.safety faults on an obstacle only when asked (the thesis's obstacles are
         # virtual); a setup that expects the obstacle-collision fault treats them as real.
+        # The loop runs the measurement's own checks (RigChecks) before every step, so the
+        # monitor does the command and motion checks only.
         real = self.setup.expect.get("fault") == "obstacle_collision"
         return SafetyMonitor(SafetyLimits(obstacle_fault=real), np.array(BASES),
-                             [(*o.position, o.radius_m) for o in self.setup.obstacles] or None)
+                             [(*o.position, o.radius_m) for o in self.setup.obstacles] or None,
+                             rig_checks=False)
 
     # -- symbols ----------------------------------------------------------------------------
     def register(self, t: SymbolTable):
@@ -557,7 +559,7 @@ def free_parts(setup: dict, connection: dict, duration_s: float | None = None) -
     s = setup_from_dict(setup)
     rig = RigDescription.from_dict(connection["rig"]) if connection.get("rig") else \
         RigDescription()
-    io = open_rig_io(rig, connection)
+    io = open_rig_io(rig, connection, period_s=s.period_s)
     ctrl = SetupController(s, home_pose(rig), duration_s, rig=rig)
     return LoopParts(io=io, controller=ctrl, holder=PoseHold(design_gains(), s.period_s),
                      close=io.close)

@@ -47,6 +47,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chain-baudrate", type=int, help="model the drive chain's byte time")
     p.add_argument("--chain-latency", type=float, default=0.0, help="drive chain latency, s")
     p.add_argument("--can-port", type=int, default=0, help="CAN server TCP port (0: any free)")
+    p.add_argument("--antialias-r-ohm", type=float, default=1000.0,
+                   help="anti-aliasing filter resistor, ohm (3.4.4; default 1000: ~118 Hz)")
+    p.add_argument("--events", type=Path,
+                   help="write events (watchdog trips, quick stops, ...) in plant time as JSON "
+                        "lines to this file (default: $HIL_SIM_EVENTS, or none)")
     return p
 
 
@@ -67,12 +72,14 @@ def main(argv=None) -> int:
         rig = load_rig(args.rig) if args.rig else RigDescription()
         faults = parse_faults(args.fault)
         config = standin_config(rig, plant_config(friction=not args.no_friction),
-                                seed=args.seed, noise=not args.no_noise, faults=faults)
+                                antialias_r_ohm=args.antialias_r_ohm, seed=args.seed,
+                                noise=not args.no_noise, faults=faults)
         links = LinkConfig(period_s=args.period, watchdog_s=args.watchdog,
                            bridge_baudrate=args.bridge_baudrate,
                            bridge_latency_s=args.bridge_latency,
                            chain_baudrate=args.chain_baudrate,
-                           chain_latency_s=args.chain_latency, can_port=args.can_port)
+                           chain_latency_s=args.chain_latency, can_port=args.can_port,
+                           events_path=str(args.events) if args.events else None)
         server = open_server(rig, config, links)
     except (OSError, ValueError) as exc:
         print(f"hil sim: {exc}", file=sys.stderr)

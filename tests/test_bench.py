@@ -47,11 +47,21 @@ def test_quick_json_report_has_every_figure_with_a_sane_structure(report):
     assert r["rates"] and r["rates"][0]["rate_hz"] == bench.RATES_HZ[0]
     for row in r["rates"]:
         assert 0.0 <= row["missed_share"] <= 1.0
+        # Missed ticks are the loop's (late, overrun, skipped deadlines) over every deadline
+        # of the window; stale frames are the link's, reported beside them.
+        assert row["deadlines"] == row["ticks"] + row["skipped"]
+        assert row["missed"] <= row["late"] + row["overruns"] + row["skipped"]
+        assert 0.0 <= row["stale_share"] <= 1.0 and row["stale_frames"] >= 0
+        assert row["bridge"]["late_taken"] <= row["bridge"]["missed"]
+    for key in ("skipped", "stale_frames"):
+        assert isinstance(r[key], int) and r[key] >= 0
+    assert 0.0 <= r["stale_share"] <= 1.0
     assert r["sim_speed_x"] > 0 and r["sim_speed_bare_x"] > 0
     assert all(v > 0 for k, v in r["sim_breakdown_us"].items() if k != "loop_overhead")
     assert r["two_part_over_three_part"] > 0 and r["two_part_over_three_part_kernels"] > 0
     if cyclictest.available():
         assert_tails(r["cyclictest_us"], "cyclictest_us", ("p50", "p99", "p99_9", "max"))
+        assert 0.0 <= r["cyclictest_late_share"] <= 1.0 and 0.0 <= r["loop_late_share"] <= 1.0
         kinds = [w["kind"] for w in r["windows"]]
         assert kinds == ["loop", "cyclictest"] * (len(kinds) // 2), "windows alternate"
     else:
@@ -60,7 +70,7 @@ def test_quick_json_report_has_every_figure_with_a_sane_structure(report):
     assert m["nproc"] >= 1 and len(m["load_avg"]) == 3
     assert set(r["realtime"]) == {"granted", "refused"}
     assert set(r["targets"]) == {"full_stack_p99_us", "sim_speed_x",
-                                 "lateness_p99_over_cyclictest_p99"}
+                                 "lateness_p99_over_cyclictest_p99", "max_rate_hz"}
 
 
 @pytest.mark.slow
@@ -69,6 +79,21 @@ def test_the_table_renders_every_section(report):
     for heading in ("compute per tick", "free loop at 1 kHz", "highest rate", "lockstep",
                     "targets:"):
         assert heading in text
+
+
+def test_skipped_deadlines_and_stale_frames_come_from_the_trace_or_a_fallback():
+    columns = ["seq", "tick", "t", "compute_us", "lateness_us", "flags", "rig.seq",
+               "rig.stale_frames", "loop.skipped"]
+    records = np.array([[k, k, k * 1e-3, 0, 0, 0, seq, stale, skip] for k, (seq, stale, skip)
+                        in enumerate([(1, 4, 0), (2, 4, 0), (2, 5, 3), (3, 5, 3), (3, 6, 3)])],
+                       dtype=np.float64)
+    assert bench._skipped(records, columns, None) == 3
+    assert bench._stale_frames(records, columns) == 2  # grown within the window
+    # A trace without the columns: the loop's result, and the ticks whose seq repeats.
+    old = [c for c in columns if c not in ("rig.stale_frames", "loop.skipped")]
+    records = records[:, [columns.index(c) for c in old]]
+    assert bench._skipped(records, old, object()) == 0
+    assert bench._stale_frames(records, old) == 2
 
 
 def test_the_full_stack_closes_the_loop_on_the_lockstep_stand_in():

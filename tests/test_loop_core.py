@@ -1,5 +1,7 @@
 """The loop itself: the joint PD on the lockstep stand-in, faults, hold/resume, commands."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -231,6 +233,25 @@ def test_paced_run_reports_lateness_without_asserting_timing(prefix):
     late = (cols["flags"].astype(int) & 1) != 0
     assert late.sum() == result.late_ticks == cols["loop.late_ticks"][-1]
     loop.close(unlink=True)
+
+
+def test_pacer_skips_the_deadlines_a_stall_passed():
+    """A tick that starts more than a period late moves the grid on by whole periods to the
+    first deadline still ahead (as cyclictest does), and counts what it skipped. The stall is
+    a sleep, so the lateness has a floor but no ceiling: nothing here depends on timing."""
+    p = Pacer(1e-3)
+    p.start()
+    due = p.deadline_ns(1)
+    time.sleep(0.005)  # tick 1 starts at least 4 ms after its deadline
+    late = p.wait(1)
+    woke = due + late
+    assert late >= 4_000_000
+    assert p.skipped == late // p.period_ns >= 4
+    nxt = p.deadline_ns(2)
+    assert woke < nxt <= woke + p.period_ns
+    assert (nxt - due) % p.period_ns == 0  # still on the grid of period multiples
+    p.start()
+    assert p.skipped == 0
 
 
 def test_pacer_and_realtime_report():

@@ -2,10 +2,11 @@
 NSK chain and the I/O bridge on ptys, paced to real time. The trace holds every tick and
 flags the late ones (timing itself is never asserted: this VM loses the CPU for tens of ms).
 
-The move is small and slow (4 cm, joints below 0.9 rad/s): after a stall the
-loop runs the missed ticks back to back against a plant on its own clock, and the backward
-difference then overestimates the speed by the stall's length in periods, which trips the
-joint-velocity check of a fast move (docs/loop.md, "Headless runs").
+The move is small and slow (4 cm, joints below 0.9 rad/s): after a stall the plant has moved
+on its own clock for the whole stall, the loop skips the deadlines it missed, and the
+backward difference over the one tick that spans the stall overestimates the speed by the
+stall's length in periods, which trips the joint-velocity check of a fast move (docs/loop.md,
+"Headless runs").
 """
 
 import json

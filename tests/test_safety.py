@@ -114,6 +114,26 @@ def test_stale_sensor_data_after_the_allowed_repeated_frames():
     assert results[3][0] == "sensor_stale"
 
 
+def test_repeated_frames_of_a_budgeted_bridge_fault_only_once_the_frame_is_old_enough():
+    # A bridge exchange that waits only a budget repeats a frame for every tick of a slow
+    # answer: the repeats alone are not a quiet bridge, the frame's age (s) decides too.
+    mon = monitor(max_lost_frames=3, max_stale_s=0.05)
+    ages = [0.0, 0.001, 0.002, 0.003, 0.02, 0.049, 0.05, 0.06]
+    results = []
+    for age in ages:
+        m = healthy(seq=7)
+        m.frame_age_s = age
+        results.append(check(mon, m=m))
+    assert results[:6] == [None] * 6  # three repeats and more, but younger than 50 ms
+    assert results[6][0] == "sensor_stale" and "50 ms" in results[6][1]
+    # A fresh frame starts the count again.
+    mon = monitor(max_lost_frames=3, max_stale_s=0.05)
+    for k in range(20):
+        m = healthy(seq=k // 2)  # every frame used twice
+        m.frame_age_s = 0.0 if k % 2 == 0 else 0.5
+        assert check(mon, m=m) is None
+
+
 def test_missed_deadlines_fault_only_after_the_allowed_time():
     mon = monitor(max_late_ms=20.0)
     period = 1e-3

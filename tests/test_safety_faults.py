@@ -18,7 +18,7 @@ import pytest
 import hil.standin
 from drivers.bridge import BridgeBoard
 from drivers.rig import RigDescription, thesis_joints
-from firmware_sim.cia402 import ENABLED, FAULT
+from firmware_sim.cia402 import ENABLED, FAULT, SWITCH_ON_DISABLED
 from firmware_sim.faults import parse_fault
 from hil.loop import shm
 from hil.loop.core import Loop, LoopConfig, LoopParts
@@ -156,11 +156,31 @@ def test_an_emcy_from_a_cia402_drive_is_a_drive_alarm(prefix, tmp_path):
     # The injected alarm makes the drive send an EMCY and go to fault: its statusword says so.
     parts, standin = joint_pd_parts(["drive-alarm@0.5:right2"], rig=can_rig())
     result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.0)
-    # The drive in fault refuses Shutdown (it is off already): reported, the others go off.
-    assert_safe_stop(result, writes, flight, "drive_alarm", standin,
-                     stop="safe stop incomplete: DriverError: node 13")
-    assert "right joint 2" in result.fault_reason
+    # The drive in fault makes no torque already: the quick stop of the disable leaves it as
+    # it is (reported by the driver, not raised) and stops the others.
+    assert_safe_stop(result, writes, flight, "drive_alarm", standin)
+    assert "right joint 2 alarm output set (EMCY 0x9000)" in result.fault_reason
     assert standin.drive(1, 1).state == FAULT
+    chain = parts.io.cia402
+    assert chain.stopped[13] == "fault (0x9000)" and chain.stopped[11] == "switch on disabled"
+    assert chain.feedback[13].emcy_code == 0x9000
+
+
+def test_an_emcy_alone_is_a_drive_alarm_and_the_safe_stop_quick_stops_the_drives(prefix,
+                                                                                 tmp_path):
+    # A warning EMCY: the drive stays in operation enabled, only the EMCY says something is
+    # wrong. The host's feedback alarm is set from it, so the loop faults at once.
+    parts, standin = joint_pd_parts(["drive-emcy@0.5:right2=0x4310"], rig=can_rig())
+    result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.0)
+    k = assert_safe_stop(result, writes, flight, "drive_alarm", standin)
+    assert "right joint 2 alarm output set (EMCY 0x4310)" in result.fault_reason
+    assert 295 <= k < 310  # 0.5 s of plant time, as the other injected faults
+    chain = parts.io.cia402
+    assert chain.feedback[13].emcy_code == 0x4310
+    # The disable's quick stop (0x605A = 0): straight to switch on disabled, no torque.
+    assert chain.stopped == {11: "switch on disabled", 13: "switch on disabled"}
+    assert standin.drive(1, 1).state == SWITCH_ON_DISABLED
+    assert standin.drive(1, 1).error_code == 0x4310  # latched until a fault reset
 
 
 def test_drive_chain_faults_refuse_the_run_while_configuring(prefix, tmp_path):
@@ -297,11 +317,15 @@ def test_the_loop_faults_with_parent_lost_when_its_parent_dies(prefix, tmp_path)
 
 
 def test_killing_the_loop_lets_the_bridge_watchdog_zero_the_dacs(prefix, tmp_path):
+    from watchdog_events import assert_watchdog_stop, wait_for_events
+
     from hil.loop.process import LoopProcess
     from hil.loop.states import RunState
     from hil.sim import SimProcess
 
-    with SimProcess(("--seed", "4")) as sim:
+    events = tmp_path / "events.jsonl"
+    # The stand-in's report in plant time (tests/test_watchdog_kill.py sets HIL_SIM_EVENTS).
+    with SimProcess(("--seed", "4", "--events", str(events))) as sim:
         loop = LoopProcess("hil.loop.joint_pd:free_demo",
                            {"connection": sim.connection,
                             "target_offset": [[0.4, 0.0], [-0.4, 0.0]]},
@@ -312,19 +336,14 @@ def test_killing_the_loop_lets_the_bridge_watchdog_zero_the_dacs(prefix, tmp_pat
             time.sleep(0.2)  # the arms are moving towards the offset target
             os.kill(loop.pid, signal.SIGKILL)
             loop.process.join(10)
-            # The watchdog time (50 ms) plus generous slack for this VM, then listen in as a
-            # new host: the bridge says its watchdog tripped, and the counters stand still.
-            time.sleep(1.5)
+            got = wait_for_events(events)
+            # Then listen in as a new host: the bridge says its watchdog tripped.
             board = BridgeBoard.open(sim.connection["bridge"]["port"])
             try:
-                frames = [board.exchange(np.zeros(8, dtype=np.int64)) for _ in range(3)]
+                board.exchange(np.zeros(8, dtype=np.int64))
                 assert board.last.watchdog_trips >= 1
-                time.sleep(1.0)
-                later = board.exchange(np.zeros(8, dtype=np.int64))
             finally:
                 board.close()
-            moved = np.abs(later.counters.astype(np.int64)
-                           - frames[-1].counters.astype(np.int64))
-            assert np.all(moved < 200), moved  # at rest (a few counts of settling at most)
         finally:
             loop.cleanup()
+    print(assert_watchdog_stop(got))  # the figures (plant time), for docs/wire.md

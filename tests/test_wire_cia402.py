@@ -18,6 +18,7 @@ from firmware_sim.cia402 import (
     EMCY_HEARTBEAT,
     EMCY_SYNC,
     ENABLED,
+    FAULT,
     QUICK_STOP,
     SWITCH_ON_DISABLED,
 )
@@ -69,7 +70,7 @@ def test_nmt_start_heartbeat_and_sdo_access(cia402_pair):
     assert chain.read(1, "device_type") == 0x00020192
     got = chain.configure_torque_mode(1)
     assert got == {"torque_mode": True, "mode_of_operation": 10, "rated_torque_nm": 88.2,
-                   "max_torque_permille": 1000}
+                   "max_torque_permille": 1000, "quick_stop_option": 0}
     assert s.drive(0, 0).node.nmt.state == "OPERATIONAL"
     assert wait_for(lambda: 1 in chain.last_heartbeat)  # its heartbeat, as configured
     assert s.drive(0, 0).node.sdo[0x1017].raw == round(chain.heartbeat_s * 1000)  # via SDO
@@ -168,6 +169,8 @@ def test_fault_reset_needs_the_edge(cia402_pair):
     assert state_of(chain.read(4, "statusword")) == "switch on disabled"
 
 
+# Quick stop option 2: the braked stop, so the quick stop is seen braking the joint.
+@pytest.mark.parametrize("cia402_pair", [{"chain": {"quick_stop_option": 2}}], indirect=True)
 def test_a_lost_sync_quick_stops_the_drive(cia402_pair):
     s, chain = cia402_pair
     chain.configure_torque_mode(1)  # SYNC timeout 100 ms (sync_timeout_s)
@@ -203,3 +206,143 @@ def test_heartbeat_loss_quick_stops_the_drive_and_the_host_sees_it(cia402_pair):
     assert wait_for(lambda: any(e.code == EMCY_HEARTBEAT for e in chain.nodes[2].emcy.log))
     assert wait_for(lambda: "heartbeat lost" in chain.alarms(2), 3.0)
     assert "0x8130" in chain.alarms(2)
+
+
+# -- quick stop (0x605A) and the host's servo off ------------------------------------------
+def enabled_and_moving(s, chain, node, tau_nm, ticks=100):
+    """Node configured, enabled and pushed for `ticks` periods (frictionless: it moves)."""
+    chain.configure_torque_mode(node)
+    chain.servo(node, True)
+    chain.set_torque(node, tau_nm)
+    tick(s, chain, ticks)
+    assert state_of(chain.feedback[node].statusword) == "operation enabled"
+
+
+def test_servo_off_is_a_quick_stop_with_zero_torque_at_once_by_default(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 1, 20.0)
+    assert abs(s.plant.qd[0, 0]) > 0.5
+    assert chain.read(1, "quick_stop_option") == 0  # the host's default: stop category 0
+    assert chain.servo(1, False) == "switch on disabled"
+    assert chain.stopped[1] == "switch on disabled"
+    chain.set_torque(1, 20.0)  # the loop still writing: the RPDO carries 0x02, not 0x0F
+    tick(s, chain, 5)
+    assert s.plant.tau[0, 0] == 0.0 and s.drive(0, 0).state == SWITCH_ON_DISABLED
+    assert state_of(chain.feedback[1].statusword) == "switch on disabled"
+    chain.servo(1, True)  # and servo on works again from there
+    assert state_of(chain.read(1, "statusword")) == "operation enabled"
+
+
+@pytest.mark.parametrize("cia402_pair", [{"chain": {"quick_stop_option": 2}}], indirect=True)
+def test_a_braked_quick_stop_goes_through_quick_stop_active_to_switch_on_disabled(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 1, 20.0, ticks=200)
+    qd = s.plant.qd[0, 0]
+    assert chain.quick_stop(1) == "quick stop active"
+    tick(s, chain)
+    assert s.plant.tau[0, 0] < 0  # braking against the motion, not the commanded torque
+    assert chain.feedback[1].alarm  # quick stop active reads as an alarm
+    states = []
+    for _ in range(400):
+        tick(s, chain)
+        states.append(state_of(chain.feedback[1].statusword))
+    # Braked to below 0.02 rad/s (frictionless plant: only the drive stops it), then off
+    # (and free: the swinging elbow may then move it again).
+    assert states[0] == "quick stop active" and states[-1] == "switch on disabled"
+    assert chain.wait_state(1, ("switch on disabled",), 1.0) == "switch on disabled"
+    assert s.plant.tau[0, 0] == 0.0
+    start, done = s.drive(0, 0).events
+    assert start["event"] == "can_quick_stop" and start["cause"] == "controlword"
+    assert done["event"] == "can_quick_stop_done" and abs(done["qd"]) < 0.02 < qd
+    assert 0 < done["t"] - start["t"] < 0.4  # plant time: 200 ms of push, braked quicker
+
+
+@pytest.mark.parametrize("cia402_pair", [{"chain": {"quick_stop_option": 1}}], indirect=True)
+def test_quick_stop_option_1_ramps_the_torque_to_zero_at_the_torque_slope(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 1, 44.1, ticks=5)  # 500 per mille
+    assert chain.quick_stop(1) == "quick stop active"
+    tau = []
+    for _ in range(60):
+        tick(s, chain)
+        tau.append(s.plant.tau[0, 0])
+    # 10 per mille less per 1 ms tick (0x6087 = 10000 per mille / s) from 500: 50 ticks.
+    np.testing.assert_allclose(tau[:50], 44.1 - np.arange(50) * 0.882, atol=1e-9)
+    assert tau[50:] == [0.0] * 10
+    assert state_of(chain.feedback[1].statusword) == "switch on disabled"
+
+
+@pytest.mark.parametrize("cia402_pair", [{"chain": {"quick_stop_option": 6}}], indirect=True)
+def test_quick_stop_options_5_to_8_stay_and_allow_enable_operation_back(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 1, 20.0)
+    assert chain.quick_stop(1) == "quick stop active"
+    tick(s, chain, 400)  # stopped, and it stays in quick stop active with no torque
+    assert state_of(chain.feedback[1].statusword) == "quick stop active"
+    assert abs(s.plant.tau[0, 0]) < 0.1
+    chain.write(1, "controlword", 0x0F)  # transition 16
+    assert state_of(chain.read(1, "statusword")) == "operation enabled"
+
+
+def test_quick_stop_option_codes_the_drive_does_not_implement_are_refused(cia402_pair):
+    _, chain = cia402_pair
+    for option in (3, 4, 7, -1):
+        with pytest.raises(DriverError, match="SDO quick_stop_option refused"):
+            chain.write(1, "quick_stop_option", option)
+    assert chain.read(1, "quick_stop_option") == 2  # the drive's power-up value
+
+
+@pytest.mark.parametrize("cia402_pair", [{"chain": {"quick_stop_option": 2}}], indirect=True)
+def test_servo_on_ends_a_quick_stop_still_braking(cia402_pair):
+    # In lockstep nothing steps the plant between a disable and the next enable: the drive
+    # is still in quick stop active, which Shutdown cannot leave; Disable voltage can.
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 1, 20.0)
+    chain.servo(1, False)
+    assert state_of(chain.read(1, "statusword")) == "quick stop active"
+    chain.servo(1, True)
+    assert state_of(chain.read(1, "statusword")) == "operation enabled"
+    assert 1 not in chain.stopped
+
+
+def test_a_drive_in_fault_is_reported_by_servo_off_not_raised(cia402_pair, caplog):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 3, 10.0, ticks=5)
+    s.drive(1, 0).fault(EMCY_EXTERNAL)
+    with caplog.at_level("WARNING", logger="drivers.cia402"):
+        assert chain.servo(3, False) == "fault (0x9000)"
+    assert "node 3: fault (0x9000) at quick stop" in caplog.text
+    tick(s, chain, 3)  # the RPDO's controlword no longer asks for operation
+    assert s.drive(1, 0).state == FAULT and s.plant.tau[1, 0] == 0.0
+    assert chain.feedback[3].alarm
+
+
+# -- EMCY on the host ------------------------------------------------------------------------
+def test_an_emcy_is_an_alarm_before_the_statusword_says_anything(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 2, 1.0, ticks=5)
+    assert not chain.feedback[2].alarm
+    s.drive(0, 1).warn(0x4310)  # a warning EMCY: the drive runs on
+    fb = chain.sync()[2]  # the EMCY was on the bus before this SYNC's TPDO
+    assert fb.emcy_code == 0x4310 and fb.emcy_register == 0x09 and fb.emcies == 1
+    assert state_of(fb.statusword) == "operation enabled" and fb.alarm
+    assert chain.alarms(2) == ["0x4310"]
+    chain.clear_alarms(2)  # fault reset: the drive sends EMCY 0x0000, the host clears it
+    assert wait_for(lambda: chain.feedback[2].emcies == 2)
+    assert chain.feedback[2].emcy_code == 0 and chain.alarms(2) == []
+    tick(s, chain)
+    assert not chain.feedback[2].alarm
+
+
+def test_every_drive_fault_sends_its_emcy_code_and_the_host_keeps_it(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 4, 9.8, ticks=5)  # the Right elbow, full torque
+    for _ in range(3000):  # frictionless, full torque: over speed (Table D-1: 4.5 rev/s)
+        tick(s, chain)
+        if chain.feedback[4].emcy_code:
+            break
+    fb = chain.feedback[4]
+    assert fb.emcy_code == 0x8400 and fb.emcy_register == 0x01  # over speed, generic
+    assert state_of(fb.statusword) == "fault" and chain.alarms(4) == ["0x8400"]
+    chain.clear_alarms(4)
+    assert wait_for(lambda: chain.feedback[4].emcy_code == 0)

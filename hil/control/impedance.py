@@ -35,8 +35,10 @@ of isotropic K, B on the straight line from start to target).
 import numpy as np
 from numba import njit
 
+from hil.control.packed import field, pack, starts
 from hil.kinematics import fk, jacobian, jdot_qd
 from hil.model import (
+    N_COEF,
     constant_mass_matrix,
     coriolis_centrifugal,
     coulomb_friction,
@@ -98,7 +100,7 @@ def _arm_state(kin, q1, q2, q1d, q2d):
     return x, y, j11 * q1d + j12 * q2d, j21 * q1d + j22 * q2d, j11, j12, j21, j22
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def three_part_kernel(kin, coef, comp, Minv, K, B, q, qd, x_d, xd_d, f_ext, f_v,
                       tau, qdd_c, x, xd):
     """Both arms through eqs 5-24..5-26. Inputs [arm, ...]: kin 2x5, coef 2xN, Minv, K, B
@@ -122,7 +124,7 @@ def three_part_kernel(kin, coef, comp, Minv, K, B, q, qd, x_d, xd_d, f_ext, f_v,
         x[a, 0], x[a, 1], xd[a, 0], xd[a, 1] = px, py, vx, vy
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def two_part_kernel(kin, coef, comp, Minv, K, B, q, qd, x_d, xd_d, f_ext, f_v,
                     tau, qdd_c, x, xd):
     """Both arms through eqs 5-17..5-23 (Cartesian decoupling in Cartesian space); the same
@@ -169,6 +171,38 @@ def two_part_kernel(kin, coef, comp, Minv, K, B, q, qd, x_d, xd_d, f_ext, f_v,
         x[a, 0], x[a, 1], xd[a, 0], xd[a, 1] = px, py, vx, vy
 
 
+# -- the controller's packed state -------------------------------------------------------------
+# One buffer (hil.control.packed) for the arrays the kernels read and write.
+STATE_FIELDS = (("kin", (2, 5)), ("coef", (2, N_COEF)), ("Minv", (2, 2, 2)), ("K", (2, 2, 2)),
+                ("B", (2, 2, 2)), ("tau", (2, 2)), ("qdd_c", (2, 2)), ("x", (2, 2)),
+                ("xd", (2, 2)))
+(_KIN, _COEF, _MINV, _K, _B, _TAU, _QDD_C, _X, _XD) = starts(STATE_FIELDS)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _fields(s):
+    """The views of STATE_FIELDS in the packed state s."""
+    return (field(s, _KIN, (2, 5)), field(s, _COEF, (2, N_COEF)), field(s, _MINV, (2, 2, 2)),
+            field(s, _K, (2, 2, 2)), field(s, _B, (2, 2, 2)), field(s, _TAU, (2, 2)),
+            field(s, _QDD_C, (2, 2)), field(s, _X, (2, 2)), field(s, _XD, (2, 2)))
+
+
+@njit(cache=True, error_model="numpy")
+def three_part_update(s, comp, q, qd, x_d, xd_d, f_ext, f_v):
+    """three_part_kernel on the packed state s (STATE_FIELDS)."""
+    kin, coef, Minv, K, B, tau, qdd_c, x, xd = _fields(s)
+    three_part_kernel(kin, coef, comp, Minv, K, B, q, qd, x_d, xd_d, f_ext, f_v, tau, qdd_c,
+                      x, xd)
+
+
+@njit(cache=True, error_model="numpy")
+def two_part_update(s, comp, q, qd, x_d, xd_d, f_ext, f_v):
+    """two_part_kernel on the packed state s (STATE_FIELDS)."""
+    kin, coef, Minv, K, B, tau, qdd_c, x, xd = _fields(s)
+    two_part_kernel(kin, coef, comp, Minv, K, B, q, qd, x_d, xd_d, f_ext, f_v, tau, qdd_c, x,
+                    xd)
+
+
 # -- set-up helpers (numpy, not per tick) ----------------------------------------------------
 def cartesian_mass(model, kin, q) -> np.ndarray:
     """M_x(q) = J^-T M^ J^-1 (kg) with the model's symmetric inertia (eqs 5-17, 5-27)."""
@@ -213,18 +247,20 @@ class ImpedanceController:
     kinematics, models: one `ArmKinematics` and one `DynamicModel` per arm. M, K, B: scalar
     (isotropic), 2 x 2, or 2 x 2 x 2 (per arm). compensation: dict of COMPENSATION_TERMS ->
     bool (all on by default). `update` returns `tau` (N m) and leaves the commanded joint
-    acceleration in `qdd_c`, the end-effector state in `x`, `xd`.
+    acceleration in `qdd_c`, the end-effector state in `x`, `xd`. Those arrays and `kin`,
+    `coef`, `Minv`, `K`, `B` are views of one buffer (STATE_FIELDS): change them in place.
     """
 
-    kernel = None  # set by the subclasses
+    kernel = None  # set by the subclasses: the per-tick kernel on the packed state
 
     def __init__(self, kinematics, models, M, K, B, compensation=None):
-        self.kin = np.stack([k.vector() for k in kinematics])
-        self.coef = np.stack([np.asarray(m.coefficients, dtype=np.float64) for m in models])
         self.M = _per_arm(M, "M")
-        self.K = _per_arm(K, "K")
-        self.B = _per_arm(B, "B")
-        self.Minv = np.linalg.inv(self.M)
+        self._state, views = pack(STATE_FIELDS, {
+            "kin": np.stack([k.vector() for k in kinematics]),
+            "coef": np.stack([np.asarray(m.coefficients, dtype=np.float64) for m in models]),
+            "Minv": np.linalg.inv(self.M), "K": _per_arm(K, "K"), "B": _per_arm(B, "B")})
+        for name, view in views.items():
+            setattr(self, name, view)
         compensation = dict(compensation or {})
         unknown = set(compensation) - set(COMPENSATION_TERMS)
         if unknown:
@@ -232,10 +268,6 @@ class ImpedanceController:
                              f"known: {COMPENSATION_TERMS}")
         self.comp = np.array([1.0 if compensation.get(t, True) else 0.0
                               for t in COMPENSATION_TERMS])
-        self.tau = np.zeros((2, 2))
-        self.qdd_c = np.zeros((2, 2))
-        self.x = np.zeros((2, 2))
-        self.xd = np.zeros((2, 2))
         self._zero = np.zeros((2, 2))
         self._kernel = type(self).kernel
 
@@ -244,9 +276,8 @@ class ImpedanceController:
         f_ext: force each end-effector exerts on its environment, f_v: virtual force on it
         (N, base frame). Missing inputs are zero."""
         z = self._zero
-        self._kernel(self.kin, self.coef, self.comp, self.Minv, self.K, self.B, q, qd,
-                     x_d, z if xd_d is None else xd_d, z if f_ext is None else f_ext,
-                     z if f_v is None else f_v, self.tau, self.qdd_c, self.x, self.xd)
+        self._kernel(self._state, self.comp, q, qd, x_d, z if xd_d is None else xd_d,
+                     z if f_ext is None else f_ext, z if f_v is None else f_v)
         return self.tau
 
 
@@ -254,12 +285,12 @@ class ThreePartImpedance(ImpedanceController):
     """Linear Cartesian law, Cartesian decoupling of a joint-decoupled arm, joint decoupling
     (5.1.3, eqs 5-24..5-26)."""
 
-    kernel = three_part_kernel
+    kernel = three_part_update
 
 
 class TwoPartImpedance(ImpedanceController):
     """Linear Cartesian law and Cartesian decoupling in Cartesian space (5.1.2, eqs
     5-17..5-23): the original scheme the three-part one is compared with (Table 5-1)."""
 
-    kernel = two_part_kernel
+    kernel = two_part_update
 

@@ -31,9 +31,10 @@ import numpy as np
 from numba import njit
 
 from hil.control.impedance import COMP_INERTIA
+from hil.control.packed import field, pack, starts
 from hil.control.predictor import HISTORY, am_predict_correct, push_history
 from hil.filters import biquad_step, butterworth2
-from hil.model import constant_mass_matrix, mass_matrix_sym
+from hil.model import N_COEF, constant_mass_matrix, mass_matrix_sym
 
 # Weights of a(k-1), a(k-2) for the estimate's lag (ticks).
 LAG_WEIGHTS = {1.0: (1.0, 0.0), 1.5: (0.5, 0.5)}
@@ -48,7 +49,7 @@ def observer_inertia(c, inertia_on, q2):
     return m11, 0.5 * (m12 + m21), m22
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def observer_kernel(coef, comp, q, qdd_meas, qdd_c, weights, gain, filt, filt_state,
                     predict, hist, a_prev, d, delta, delta_used, tau_obs):
     """One tick of the observer for both arms, state in place.
@@ -78,6 +79,26 @@ def observer_kernel(coef, comp, q, qdd_meas, qdd_c, weights, gain, filt, filt_st
             a_prev[0, a, j] = qdd_c[a, j] + delta_used[a, j]
 
 
+# The observer's arrays in one buffer (hil.control.packed); `filtered` is 1.0 with the filter
+# (coefficients in `filt`), 0.0 without.
+STATE_FIELDS = (("coef", (2, N_COEF)), ("weights", (2,)), ("filtered", (1,)), ("filt", (5,)),
+                ("filt_state", (4, 4)), ("hist", (4, HISTORY)), ("a_prev", (2, 2, 2)),
+                ("d", (2, 2)), ("delta", (2, 2)), ("delta_used", (2, 2)), ("tau", (2, 2)))
+(_COEF, _WEIGHTS, _FILTERED, _FILT, _FILT_STATE, _HIST, _A_PREV, _D, _DELTA, _DELTA_USED,
+ _TAU) = starts(STATE_FIELDS)
+
+
+@njit(cache=True, error_model="numpy")
+def observer_update(s, comp, gain, predict, q, qdd_meas, qdd_c):
+    """observer_kernel on the packed state s (STATE_FIELDS)."""
+    filt = field(s, _FILT, (5 if s[_FILTERED] != 0.0 else 0,))
+    observer_kernel(field(s, _COEF, (2, N_COEF)), comp, q, qdd_meas, qdd_c,
+                    field(s, _WEIGHTS, (2,)), gain, filt, field(s, _FILT_STATE, (4, 4)), predict,
+                    field(s, _HIST, (4, HISTORY)), field(s, _A_PREV, (2, 2, 2)),
+                    field(s, _D, (2, 2)), field(s, _DELTA, (2, 2)), field(s, _DELTA_USED, (2, 2)),
+                    field(s, _TAU, (2, 2)))
+
+
 class PerturbationObserver:
     """The observer for both arms (module docstring); state in preallocated arrays.
 
@@ -85,7 +106,9 @@ class PerturbationObserver:
     controller's switch vector `comp` (its inertia switch picks the observer's inertia);
     gain g in [0, 1]; filter_hz: Butterworth cut-off on the observer signal (None: none);
     predictor: the Adams-Moulton predictor-corrector (5.4); lag: of the acceleration
-    estimate, 1 or 1.5 ticks.
+    estimate, 1 or 1.5 ticks. The arrays (`coef`, `weights`, `filt`, `filt_state`, `hist`,
+    `a_prev`, `d`, `delta`, `delta_used`, `tau`) are views of one buffer (STATE_FIELDS):
+    change them in place.
     """
 
     def __init__(self, models, comp, period_s: float, gain: float = 1.0,
@@ -94,20 +117,19 @@ class PerturbationObserver:
             raise ValueError(f"observer gain must be in [0, 1], got {gain}")
         if lag not in LAG_WEIGHTS:
             raise ValueError(f"lag must be one of {sorted(LAG_WEIGHTS)} ticks, got {lag}")
-        self.coef = np.stack([np.asarray(m.coefficients, dtype=np.float64) for m in models])
+        values = {"coef": np.stack([np.asarray(m.coefficients, dtype=np.float64)
+                                    for m in models]), "weights": LAG_WEIGHTS[lag]}
+        if filter_hz:
+            values.update(filtered=(1.0,), filt=butterworth2(filter_hz, period_s))
+        self._state, views = pack(STATE_FIELDS, values)
+        for name, view in views.items():
+            if name != "filtered":
+                setattr(self, name, view)
+        if not filter_hz:
+            self.filt = np.zeros(0)
         self.comp = np.asarray(comp, dtype=np.float64)
         self.gain = float(gain)
-        self.weights = np.array(LAG_WEIGHTS[lag])
-        self.filt = (np.array(butterworth2(filter_hz, period_s)) if filter_hz
-                     else np.zeros(0))
-        self.filt_state = np.zeros((4, 4))
         self.predictor = bool(predictor)
-        self.hist = np.zeros((4, HISTORY))
-        self.a_prev = np.zeros((2, 2, 2))
-        self.d = np.zeros((2, 2))
-        self.delta = np.zeros((2, 2))
-        self.delta_used = np.zeros((2, 2))
-        self.tau = np.zeros((2, 2))
 
     def update(self, q, qdd_meas, qdd_c) -> np.ndarray:
         """Observer torque (N m, [arm, joint]) to add to the controller's for this tick.
@@ -115,7 +137,5 @@ class PerturbationObserver:
         q: measured angles; qdd_meas: joint-acceleration estimate (see `lag`); qdd_c: the
         controller's commanded joint acceleration of this tick (rad/s^2).
         """
-        observer_kernel(self.coef, self.comp, q, qdd_meas, qdd_c, self.weights, self.gain,
-                        self.filt, self.filt_state, self.predictor, self.hist, self.a_prev,
-                        self.d, self.delta, self.delta_used, self.tau)
+        observer_update(self._state, self.comp, self.gain, self.predictor, q, qdd_meas, qdd_c)
         return self.tau

@@ -39,14 +39,14 @@ def am_correct(ystar, y0, y1, y2, y3):
     return y0 + (9.0 * ystar + 10.0 * y0 - 24.0 * y1 + 6.0 * y2 - y3) / 24.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def am_predict_correct(h):
     """Predict then correct from a history h[0] = y_n (newest) .. h[4] = y_{n-4}."""
     ystar = am_predict(h[0], h[1], h[2], h[3], h[4])
     return am_correct(ystar, h[0], h[1], h[2], h[3])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def push_history(h, y):
     """Shift the history one sample back and put y in front (h[0] newest)."""
     for i in range(h.shape[0] - 1, 0, -1):

@@ -20,7 +20,7 @@ from hil.filters import biquad_step
 DEFAULT_CUTOFF_HZ = 20.0  # 5.5.3.1, test 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def accelerometer_step(G, base_angle, Qprev, count, C, S, raw, q, accel, T, out):
     """One tick for every arm: G [arm] geometry rows (l1, r_x, r_y, b_x, b_y); Qprev [arm,
     joint] the last angles; raw [arm, joint] the last unfiltered estimate (held at the

@@ -26,7 +26,7 @@ import math
 from numba import njit
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def accel_output(l1, rx, ry, q2, q1d, q2d, q1dd, q2dd):
     """(a_x, a_y) in m/s^2 along link 2's axes, without bias or noise."""
     s2, c2 = math.sin(q2), math.cos(q2)
@@ -36,7 +36,7 @@ def accel_output(l1, rx, ry, q2, q1d, q2d, q1dd, q2dd):
     return ax, ay
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def accel_output_jacobian(l1, rx, ry, q2, q1d, q2d, q1dd, q2dd, H):
     """d(a_x, a_y)/dx into the two rows of H (2 x 6, x = (q1, q2, q1d, q2d, q1dd, q2dd))."""
     s2, c2 = math.sin(q2), math.cos(q2)
@@ -55,7 +55,7 @@ def accel_output_jacobian(l1, rx, ry, q2, q1d, q2d, q1dd, q2dd, H):
     H[1, 5] = ry
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def joint_accel_from_accelerometers(l1, rx, ry, base_angle, q1, q2, q1d, q2d, ax, ay):
     """Thesis eq. 5-73, qdd = J^-1 (X_dd - J_d qd), from bias-free sensor-frame readings.
 

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def predict_covariance(P, F, Q, work):
     """P <- F P F^T + Q in place (work: n x n scratch)."""
     n = P.shape[0]
@@ -37,7 +37,7 @@ def predict_covariance(P, F, Q, work):
             P[j, i] = s
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def update_whitened(x, P, innovation, H, W, hw, ph, dx):
     """Measurement update in place: innovation = z - h(x-), H = dh/dx at x-, W = L^-1.
 

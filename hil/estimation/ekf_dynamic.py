@@ -44,12 +44,12 @@ from hil.estimation.ekf_kinematic import (
 )
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sgn(v):
     return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def model_acceleration(phi, q2, q1d, q2d, tau1, tau2):
     """a_m = M^-1 (tau - N) (rad/s^2) of the regressor model phi (2 x 6, eq. 4-18 layout)."""
     k1, k2, k3, k4, k5, k6 = phi[0, 0], phi[0, 1], phi[0, 2], phi[0, 3], phi[0, 4], phi[0, 5]
@@ -62,7 +62,7 @@ def model_acceleration(phi, q2, q1d, q2d, tau1, tau2):
     return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m21 * r1) / det
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def model_jerk(phi, x, tau1, tau2, taud1, taud2):
     """The model's jerk (rad/s^3) at state x under torque tau and torque rate taud."""
     k2, k3, k4, k5 = phi[0, 1], phi[0, 2], phi[0, 3], phi[0, 4]
@@ -79,7 +79,7 @@ def model_jerk(phi, x, tau1, tau2, taud1, taud2):
     return (m22 * w1 - m12 * w2) / det, (m11 * w2 - m21 * w1) / det
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def jerk_jacobian(phi, x, tau1, tau2, taud1, taud2, Jx):
     """d jerk / dx into Jx (2 x 6); returns the jerk too. Derivation in the module docstring:
     dj/dz = M^-1 (dw/dz - dM/dz j), with w = tau_d - M' a_m q2d - N_q q2d - N_v qdd."""
@@ -129,7 +129,7 @@ def jerk_jacobian(phi, x, tau1, tau2, taud1, taud2, Jx):
     return j1, j2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def dynamic_transition(phi, gam, x, tau1, tau2, taud1, taud2, out):
     """out = Phi(T) x + Gamma(T) jerk(x, u): the model's state one period ahead."""
     j1, j2 = model_jerk(phi, x, tau1, tau2, taud1, taud2)
@@ -141,7 +141,7 @@ def dynamic_transition(phi, gam, x, tau1, tau2, taud1, taud2, out):
         out[4 + i] = x[4 + i] + gam[2] * j
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def dynamic_transition_jacobian(phi, gam, x, tau1, tau2, taud1, taud2, F, Jx):
     """F = d(dynamic_transition)/dx (6 x 6); Jx: 2 x 6 scratch."""
     jerk_jacobian(phi, x, tau1, tau2, taud1, taud2, Jx)
@@ -159,7 +159,7 @@ def dynamic_transition_jacobian(phi, gam, x, tau1, tau2, taud1, taud2, F, Jx):
             F[4 + i, j] += gam[2] * Jx[i, j]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def ekfd_predict_arm(phi, gam, x, P, tau, tau_prev, Q, work):
     """x(n+1)-, P(n+1)- of one arm from x(n)+ under the torque tau held over the period
     (tau_prev: the one before, for the torque rate)."""
@@ -174,7 +174,7 @@ def ekfd_predict_arm(phi, gam, x, P, tau, tau_prev, Q, work):
     predict_covariance(P, F, Q, work[0])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def ekfd_step(X, XP, P, NIS, started, Qm, Am, TAU, TAUP, G, PHI, gam, Q, W, P0, work):
     """One tick for every arm: predict under TAU[arm] (the torque applied over the last
     period; TAUP the one before), update with z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y),

@@ -52,7 +52,7 @@ def jerk_input(period_s: float) -> np.ndarray:
     return np.array([T ** 3 / 6.0, T * T / 2.0, T])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def ekf_output(g, x, h, H):
     """h(x) (4) and H = dh/dx (4 x 6) of the resolver + accelerometer outputs."""
     ax, ay = accel_output(g[G_L1], g[G_RX], g[G_RY], x[1], x[2], x[3], x[4], x[5])
@@ -66,7 +66,7 @@ def ekf_output(g, x, h, H):
     accel_output_jacobian(g[G_L1], g[G_RX], g[G_RY], x[1], x[2], x[3], x[4], x[5], H[2:])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def output_update(g, x, P, z, W, work):
     """EKF measurement update of one arm with z = (q1, q2, a_x, a_y); returns the NIS."""
     h = work[3, 0, :N_OUTPUTS]
@@ -77,7 +77,7 @@ def output_update(g, x, P, z, W, work):
     return update_whitened(x, P, h, H, W, work[2, :N_OUTPUTS], work[3, 1], work[3, 2])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def linear_transition(F, x, out):
     """out = F x (6 x 6 times 6)."""
     for i in range(N_STATES):
@@ -87,7 +87,7 @@ def linear_transition(F, x, out):
         out[i] = s
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def initialise(x, P, z, P0):
     """Start from the first resolver reading at rest: q = z, qd = qdd = 0, P = P0."""
     x[0] = z[0]
@@ -97,7 +97,7 @@ def initialise(x, P, z, P0):
     P[:, :] = P0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def gather_output(q, accel, z):
     """z = (q1, q2, a_x, a_y) of one arm from its angles and accelerometer readings."""
     z[0] = q[0]
@@ -106,7 +106,7 @@ def gather_output(q, accel, z):
     z[3] = accel[1]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def ekfk_step(X, XP, P, NIS, started, Qm, Am, G, F, Q, W, P0, work):
     """One tick for every arm: predict from the last tick (x(n)- = F x(n-1)+), update with
     z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y), then the one-step prediction XP = F x(n)+

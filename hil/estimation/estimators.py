@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from drivers.rig import ARMS, RigDescription
+from hil.control.packed import field
 from hil.estimation.accel_from_accelerometer import AccelerometerAcceleration, accelerometer_step
 from hil.estimation.ekf_dynamic import EkfDynamic, ekfd_step
 from hil.estimation.ekf_kinematic import EkfKinematic, ekfk_step
@@ -54,7 +55,7 @@ def signal_names(n_arms: int = 2) -> list[str]:
     return names
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def publish(values, sd, acc, kx, kxp, knis, dx, dxp, dnis, feed):
     """Copy every estimate into values (layout of signal_names); feed: index into FEEDS."""
     for a in range(sd.shape[0]):
@@ -88,8 +89,12 @@ def publish(values, sd, acc, kx, kxp, knis, dx, dxp, dnis, feed):
 
 
 # The bank's whole state in one float64 buffer (one compiled call with few arguments: each
-# array argument costs about 0.1 us to unbox). (object, attribute, shape) in buffer order;
-# the estimators' attributes become views into the buffer, bank_step slices it the same way.
+# array argument costs about 0.05 us to unbox). (object, attribute, shape) in buffer order;
+# the estimators' attributes become views into the buffer, bank_step takes the same views
+# (hil.control.packed.field). The estimators' per-tick functions are compiled into bank_step
+# (inline="always"): called, each array view they take costs a reference count update.
+# Numba's cache checks only this file: after editing one of them, delete
+# hil/estimation/__pycache__/*.nb? (and hil/__pycache__, hil/control/__pycache__).
 def state_fields(n):
     """The packed layout for n arms (see bank_step, which reads it in this order)."""
     return (("second_difference", "_q", (n, 2, 2)), ("second_difference", "_count", (1,)),
@@ -102,57 +107,55 @@ def state_fields(n):
             ("ekf_k", "x", (n, 6)), ("ekf_k", "x_pred", (n, 6)), ("ekf_k", "P", (n, 6, 6)),
             ("ekf_k", "nis", (n,)), ("ekf_k", "started", (n,)), ("ekf_k", "geometry", (n, 5)),
             ("ekf_k", "F", (6, 6)), ("ekf_k", "Q", (6, 6)), ("ekf_k", "W", (4, 4)),
-            ("ekf_k", "P0", (6, 6)),
+            ("ekf_k", "P0", (6, 6)), ("ekf_k", "_work", (4, 6, 6)),
             ("ekf_d", "x", (n, 6)), ("ekf_d", "x_pred", (n, 6)), ("ekf_d", "P", (n, 6, 6)),
             ("ekf_d", "nis", (n,)), ("ekf_d", "started", (n,)), ("ekf_d", "tau_prev", (n, 2)),
             ("ekf_d", "geometry", (n, 5)), ("ekf_d", "phi", (n, 2, 6)), ("ekf_d", "gamma", (3,)),
-            ("ekf_d", "Q", (6, 6)), ("ekf_d", "W", (4, 4)), ("ekf_d", "P0", (6, 6)))
+            ("ekf_d", "Q", (6, 6)), ("ekf_d", "W", (4, 4)), ("ekf_d", "P0", (6, 6)),
+            ("ekf_d", "_work", (6, 6, 6)))
 
 
 @njit(cache=True, error_model="numpy")
-def _field(buf, off, i):
-    return buf[off[i]:off[i + 1]]
-
-
-@njit(cache=True, error_model="numpy")
-def bank_step(buf, off, k_work, d_work, values, q, accel, tau, T, feed):
+def bank_step(buf, off, values, q, accel, tau, T, feed):
     """The four estimators and publish in one compiled call, state in buf (state_fields)."""
     n = q.shape[0]
-    sd_q = _field(buf, off, 0).reshape((n, 2, 2))
-    sd_count = _field(buf, off, 1)
-    sd_c = _field(buf, off, 2)
-    sd_s = _field(buf, off, 3).reshape((n, 2, 4))
-    sd_out = _field(buf, off, 4).reshape((n, 2))
-    ac_g = _field(buf, off, 5).reshape((n, 5))
-    ac_base = _field(buf, off, 6)
-    ac_q = _field(buf, off, 7).reshape((n, 2))
-    ac_count = _field(buf, off, 8)
-    ac_c = _field(buf, off, 9)
-    ac_s = _field(buf, off, 10).reshape((n, 2, 4))
-    ac_raw = _field(buf, off, 11).reshape((n, 2))
-    ac_out = _field(buf, off, 12).reshape((n, 2))
-    k_x = _field(buf, off, 13).reshape((n, 6))
-    k_xp = _field(buf, off, 14).reshape((n, 6))
-    k_p = _field(buf, off, 15).reshape((n, 6, 6))
-    k_nis = _field(buf, off, 16)
-    k_started = _field(buf, off, 17)
-    k_g = _field(buf, off, 18).reshape((n, 5))
-    k_f = _field(buf, off, 19).reshape((6, 6))
-    k_q = _field(buf, off, 20).reshape((6, 6))
-    k_w = _field(buf, off, 21).reshape((4, 4))
-    k_p0 = _field(buf, off, 22).reshape((6, 6))
-    d_x = _field(buf, off, 23).reshape((n, 6))
-    d_xp = _field(buf, off, 24).reshape((n, 6))
-    d_p = _field(buf, off, 25).reshape((n, 6, 6))
-    d_nis = _field(buf, off, 26)
-    d_started = _field(buf, off, 27)
-    d_taup = _field(buf, off, 28).reshape((n, 2))
-    d_g = _field(buf, off, 29).reshape((n, 5))
-    d_phi = _field(buf, off, 30).reshape((n, 2, 6))
-    d_gam = _field(buf, off, 31)
-    d_q = _field(buf, off, 32).reshape((6, 6))
-    d_w = _field(buf, off, 33).reshape((4, 4))
-    d_p0 = _field(buf, off, 34).reshape((6, 6))
+    sd_q = field(buf, off[0], (n, 2, 2))
+    sd_count = field(buf, off[1], (1,))
+    sd_c = field(buf, off[2], (5,))
+    sd_s = field(buf, off[3], (n, 2, 4))
+    sd_out = field(buf, off[4], (n, 2))
+    ac_g = field(buf, off[5], (n, 5))
+    ac_base = field(buf, off[6], (n,))
+    ac_q = field(buf, off[7], (n, 2))
+    ac_count = field(buf, off[8], (1,))
+    ac_c = field(buf, off[9], (5,))
+    ac_s = field(buf, off[10], (n, 2, 4))
+    ac_raw = field(buf, off[11], (n, 2))
+    ac_out = field(buf, off[12], (n, 2))
+    k_x = field(buf, off[13], (n, 6))
+    k_xp = field(buf, off[14], (n, 6))
+    k_p = field(buf, off[15], (n, 6, 6))
+    k_nis = field(buf, off[16], (n,))
+    k_started = field(buf, off[17], (n,))
+    k_g = field(buf, off[18], (n, 5))
+    k_f = field(buf, off[19], (6, 6))
+    k_q = field(buf, off[20], (6, 6))
+    k_w = field(buf, off[21], (4, 4))
+    k_p0 = field(buf, off[22], (6, 6))
+    k_work = field(buf, off[23], (4, 6, 6))
+    d_x = field(buf, off[24], (n, 6))
+    d_xp = field(buf, off[25], (n, 6))
+    d_p = field(buf, off[26], (n, 6, 6))
+    d_nis = field(buf, off[27], (n,))
+    d_started = field(buf, off[28], (n,))
+    d_taup = field(buf, off[29], (n, 2))
+    d_g = field(buf, off[30], (n, 5))
+    d_phi = field(buf, off[31], (n, 2, 6))
+    d_gam = field(buf, off[32], (3,))
+    d_q = field(buf, off[33], (6, 6))
+    d_w = field(buf, off[34], (4, 4))
+    d_p0 = field(buf, off[35], (6, 6))
+    d_work = field(buf, off[36], (6, 6, 6))
     second_difference_step(sd_q, sd_count, sd_c, sd_s, q, T, sd_out)
     accelerometer_step(ac_g, ac_base, ac_q, ac_count, ac_c, ac_s, ac_raw, q, accel, T, ac_out)
     ekfk_step(k_x, k_xp, k_p, k_nis, k_started, q, accel, k_g, k_f, k_q, k_w, k_p0, k_work)
@@ -284,8 +287,8 @@ class EstimatorBank:
         """One tick: q [arm, joint] rad, accel [arm, (x, y)] m/s^2 (bias-calibrated, sensor
         frame), tau_applied [arm, joint] N m over the period that just ended (float64,
         C-contiguous; not checked here, the loop passes its own arrays)."""
-        bank_step(self._state, self._offsets, self.ekf_k._work, self.ekf_d._work, self.values,
-                  q, accel, tau_applied, self.period_s, self.feed)
+        bank_step(self._state, self._offsets, self.values, q, accel, tau_applied, self.period_s,
+                  self.feed)
         if self.identifier is not None:
             self._identify(q, tau_applied)
         self._ticks += 1

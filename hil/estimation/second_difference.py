@@ -17,7 +17,7 @@ from hil.filters import biquad_step
 DEFAULT_CUTOFF_HZ = 20.0  # 5.5.3.1, test 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def second_difference_step(Q, count, C, S, q, T, out):
     """One tick for every arm and joint: Q [arm, joint, 2] holds q(n-1), q(n-2); count: ticks
     seen (capped at 2); C (5) the filter coefficients; S [arm, joint, 4] the filter states;

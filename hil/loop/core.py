@@ -19,6 +19,7 @@ published so far stays in the ring. An exception in step, read or write is turne
 the same way; nothing escapes the loop.
 """
 
+import gc
 import time
 from dataclasses import asdict, dataclass, field
 from enum import IntEnum
@@ -29,10 +30,10 @@ from hil.loop import shm
 from hil.loop.commands import LoopCommands
 from hil.loop.params import ParamSchedule, group_from_message
 from hil.loop.rig_signals import RigSignals, torque_reason
-from hil.loop.ring import FLAG_HELD, FLAG_LATE, FLAG_OVERRUN, TraceRing
+from hil.loop.ring import FLAG_HELD, FLAG_LATE, FLAG_OVERRUN, FLAG_SKIPPED, TraceRing
 from hil.loop.states import IllegalTransition, RunState, RunStateMachine
 from hil.loop.symbols import SymbolTable
-from hil.loop.timing import Pacer, Realtime, RealtimeReport, RealtimeRequest, RunGuard
+from hil.loop.timing import Pacer, Realtime, RealtimeReport, RealtimeRequest, RunGuard, freeze_heap
 from hil.loop.trigger import Trigger, TriggerConfig
 from hil.safety import FAULT_REASONS, DeadlineCheck, RigChecks, SafetyLimits, parent_lost
 
@@ -107,6 +108,7 @@ class LoopResult:
     fault_tick: int | None = None
     late_ticks: int = 0
     overruns: int = 0
+    skipped: int = 0  # deadlines skipped after late ticks (hil.loop.timing.Pacer)
     max_compute_us: float = 0.0
     mean_compute_us: float = 0.0
     param_log: list = field(default_factory=list)
@@ -161,6 +163,8 @@ class Loop:
         self.duration_ticks = (None if cfg.duration_s is None
                                else max(1, round(cfg.duration_s / cfg.period_s)))
         self._zero = np.zeros((2, 2))
+        self._rt: Realtime | None = None
+        self._hold_k: int | None = None  # the holder's tick while armed (None: zero torque)
         self._stop = False
         self._start = False
         self._m = None
@@ -179,6 +183,8 @@ class Loop:
         self._i_late = t.add("loop.lateness_us", "us", description="start lateness, this tick")
         self._i_nlate = t.add("loop.late_ticks", description="ticks flagged late so far")
         self._i_nover = t.add("loop.overruns", description="ticks whose compute exceeded T")
+        self._i_skipped = t.add("loop.skipped", description="deadlines skipped after late "
+                                                            "ticks so far")
         self._i_held = t.add("loop.held", description="1 while held")
         self._i_fault = t.add("loop.fault", description="0, or 1 + the index of the loop's "
                                                         "fault in hil.safety.FAULT_REASONS "
@@ -195,11 +201,22 @@ class Loop:
     # -- configuring: idle -> configuring -> armed ------------------------------------------
     def configure(self) -> dict:
         """Drive set-up and read-back, counters cleared at the zero offsets, accelerometer
-        bias calibration, enable, the move to the controller's start pose; then armed."""
+        bias calibration, the run's preparation, enable, the move to the controller's start
+        pose; then armed.
+
+        Everything slow before a run (the real-time request with mlockall, the compiled
+        paths' first calls, touching the ring's pages, collecting and freezing the heap:
+        0.3-0.5 s here) happens first, before the first exchange with the rig: from then on
+        the rig gets a command every period until the run ends, or the CiA-402 drives' SYNC
+        timeout and the bridge's watchdog would stop them before tick 0. The compiled paths
+        are exercised on the measurement the rig I/O holds before its first exchange (its
+        values do not matter: nothing of the warm-up is kept)."""
         self.state.move(RunState.CONFIGURING, reason="configure")
         report = self.configure_report
         io = self.io
+        self._apply_realtime()
         try:
+            self._warmup(io.read())
             if hasattr(io, "configure"):
                 report["drives"] = {str(k): v for k, v in io.configure().items()}
             self._m = io.start() if hasattr(io, "start") else io.read()
@@ -214,9 +231,39 @@ class Loop:
         except Exception as exc:  # any failure of the set-up faults the run
             self._safe_zero()
             self.state.fault(f"configuring failed: {type(exc).__name__}: {exc}")
+            self._end_preparation()
             return report
         self.state.move(RunState.ARMED, reason="configured")
         return report
+
+    def _apply_realtime(self):
+        if self.config.realtime is not None and self._rt is None:
+            self._rt = Realtime(self.config.realtime)
+            self.realtime_report = self._rt.apply()
+
+    def _end_preparation(self):
+        """Undo configure's real-time request and heap freeze (the run is over or never ran)."""
+        if self._rt is not None:
+            self._rt.restore()
+            self._rt = None
+        gc.unfreeze()
+
+    def _keep_alive(self):
+        """One period's command while armed: the pose holder's on the pose the start move
+        reached, else zero torque; a rig that cannot take it faults the run."""
+        try:
+            m = self.io.read()
+            tau = self._zero
+            if self._hold_k is not None:
+                tau, status = self.holder.step(self._hold_k, m)
+                self._hold_k += 1
+                if status != Status.OK or torque_reason(tau):
+                    tau = self._zero
+            self.io.write(tau)
+        except Exception as exc:
+            self._safe_zero()
+            self.state.fault(f"armed: the rig refused the hold command: "
+                             f"{type(exc).__name__}: {exc}")
 
     def _move_to(self, pose: np.ndarray) -> dict:
         if self.holder is None:
@@ -235,6 +282,7 @@ class Loop:
                 raise RuntimeError(f"pose holder stopped at tick {k}: "
                                    f"{getattr(self.holder, 'fault_reason', '') or status}")
             self.io.write(tau)
+        self._hold_k = n_total  # while armed the holder keeps the pose it reached
         err = float(np.max(np.abs(self.io.read().q - pose)))
         if err > cfg.start_tolerance_rad:
             raise RuntimeError(f"start pose not reached: error {err:.4f} rad > "
@@ -249,32 +297,38 @@ class Loop:
         if self.state.state is RunState.ARMED and self.config.wait_for_start_s is not None:
             self._wait_for_start()
         if self.state.state is not RunState.ARMED:
-            return self._finish(0, [0, 0, 0.0, 0.0])
-        rt = Realtime(self.config.realtime) if self.config.realtime else None
-        if rt is not None:
-            self.realtime_report = rt.apply()
+            self._end_preparation()
+            return self._finish(0, [0, 0, 0.0, 0.0, 0])
         try:
-            self._warmup()
             with RunGuard():
                 self.state.move(RunState.RUNNING, 0, "start")
                 tick, stats = self._ticks()
         finally:
-            if rt is not None:
-                rt.restore()
+            self._end_preparation()
         return self._finish(tick, stats)
 
     def _wait_for_start(self):
+        """Armed until a start command, the rig fed every period (`_keep_alive`), as a rig
+        waiting for its operator needs: the bridge's watchdog and the CiA-402 drives' SYNC
+        timeout would otherwise stop the drives before the run. Sleep only: no spinning
+        while nothing is timed."""
         end = time.monotonic() + self.config.wait_for_start_s
+        pacer = Pacer(self.config.period_s, paced=True, spin_s=0.0)
+        pacer.start()
+        k = 0
         while self.state.state is RunState.ARMED and not self._start:
+            pacer.wait(k)
+            k += 1
+            self._keep_alive()
             if self.commands.pending():
                 self._poll(-1)
             elif time.monotonic() > end:
                 self.state.fault(f"no start command within {self.config.wait_for_start_s} s")
-            else:
-                time.sleep(0.001)
 
-    def _warmup(self):
-        m = self.io.read()
+    def _warmup(self, m):
+        """The tick's compiled paths called once each on measurement m (no state kept), the
+        ring's pages touched, the heap collected and frozen (RunGuard's collection at the
+        start is then quick: it walks only what was made since)."""
         for part in (self.controller, self.holder):
             if hasattr(part, "warmup"):
                 part.warmup(m)
@@ -285,6 +339,7 @@ class Loop:
             torque_reason(self._zero)
             self.signals.publish_tau(self._zero)
         self.signals.publish_tau(self._zero)
+        freeze_heap()
 
     def _ticks(self):
         cfg = self.config
@@ -299,26 +354,32 @@ class Loop:
                         else period_s / 10) * 1e9)
         max_late = cfg.max_late_in_row
         checks, deadline, ppid = self.checks, DeadlineCheck(cfg.max_late_ms), cfg.parent_pid
+        # The per-tick path looks names up locally (attribute and global lookups are a
+        # measurable share of a tick that costs a few microseconds in all).
+        OK, FINISHED = Status.OK, Status.FINISHED
+        sm, HELD = self.state, RunState.HELD
+        wait, paced = pacer.wait, pacer.paced
         i_fault, other = self._i_fault, len(FAULT_REASONS) + 1
         duration = self.duration_ticks
         i_tick, i_t, i_comp, i_late = self._i_tick, self._i_t, self._i_compute, self._i_late
         i_nlate, i_nover, i_held = self._i_nlate, self._i_nover, self._i_held
+        i_skipped = self._i_skipped
         clock = time.perf_counter_ns
         zero = self._zero
-        n_late = n_over = late_row = 0
+        n_late = n_over = late_row = skipped = 0
         max_c = sum_c = 0
         tick = 0
         reason = None
         status = Status.OK
         pacer.start(delay_s=2 * cfg.spin_s)
         while True:
-            lateness = pacer.wait(tick)
+            lateness = wait(tick) if paced else 0
             t_start = clock()
             if params.busy:
                 params.apply_due(tick)
                 if params.events:
                     self._send_events()
-            held = self.state.state is RunState.HELD
+            held = sm.state is HELD
             try:
                 m = io.read()
                 self._m = m
@@ -331,7 +392,7 @@ class Loop:
                     values[i_fault] = FAULT_REASONS.index(fault[0]) + 1
                 else:
                     tau, status = (holder if held else ctrl).step(tick, m)
-                    if status != Status.OK:
+                    if status != OK:
                         reason = (getattr(holder if held else ctrl, "fault_reason", "")
                                   or Status(status).name.lower())
                     else:
@@ -341,14 +402,14 @@ class Loop:
                             values[i_fault] = FAULT_REASONS.index("nan_in_command") + 1
             except Exception as exc:  # a failure in a tick becomes a fault, never escapes
                 status, reason = Status.FAULT, f"{type(exc).__name__} in tick: {exc}"
-            if status != Status.OK:
+            if status != OK:
                 tau = zero
-                if status != Status.FINISHED and values[i_fault] == 0:
+                if status != FINISHED and values[i_fault] == 0:
                     values[i_fault] = other
             try:
                 io.write(tau)
             except Exception as exc:
-                if status == Status.OK or status == Status.FINISHED:
+                if status == OK or status == FINISHED:
                     status, reason = Status.FAULT, f"write failed: {type(exc).__name__}: {exc}"
             sig.publish_tau(tau)
             values[i_tick] = tick
@@ -368,6 +429,10 @@ class Loop:
                 n_over += 1
             if held:
                 flags |= FLAG_HELD
+            if pacer.skipped != skipped:
+                skipped = pacer.skipped
+                flags |= FLAG_SKIPPED
+                values[i_skipped] = skipped
             values[i_nlate] = n_late
             values[i_nover] = n_over
             ring.publish(tick, tick * period_s, compute * 1e-3, lateness * 1e-3, flags, values)
@@ -378,7 +443,7 @@ class Loop:
             trig.evaluate(tick, values)
             if cmds.pending():
                 self._poll(tick)
-            if status != Status.OK:
+            if status != OK:
                 break
             if max_late and late_row >= max_late:
                 status, reason = Status.FAULT, f"{late_row} ticks late in a row"
@@ -388,7 +453,7 @@ class Loop:
                 tick -= 1
                 break
         self._end_status, self._end_reason = status, reason
-        return tick, [n_late, n_over, max_c * 1e-3, sum_c * 1e-3 / (tick + 1)]
+        return tick, [n_late, n_over, max_c * 1e-3, sum_c * 1e-3 / (tick + 1), skipped]
 
     # -- commands (between ticks, only when one is waiting) ----------------------------------
     def _poll(self, tick: int):
@@ -476,10 +541,10 @@ class Loop:
         self.ring.close_writer()
         if sm.state is RunState.FAULTED and self.config.flight_record_path:
             self._write_flight_record()
-        n_late, n_over, max_c, mean_c = stats
+        n_late, n_over, max_c, mean_c, skipped = stats
         self.result = LoopResult(
             state=sm.state.label, ticks=self.ring.head, fault_reason=sm.fault_reason,
-            fault_tick=sm.fault_tick, late_ticks=n_late, overruns=n_over,
+            fault_tick=sm.fault_tick, late_ticks=n_late, overruns=n_over, skipped=skipped,
             max_compute_us=float(max_c), mean_compute_us=float(mean_c),
             param_log=[asdict(c) for c in self.params.log],
             transitions=[{"tick": t.tick, "from": t.source.label, "to": t.target.label,
@@ -491,9 +556,10 @@ class Loop:
         return self.result
 
     def _safe_zero(self) -> str | None:
-        """Zero torque and servo off (NSK chain: servo off; CiA-402: Shutdown, no torque); the
-        reason if that failed. When the rig's disable stops at one drive (a CiA-402 drive in
-        fault refuses Shutdown), every drive is still switched off on its own."""
+        """Zero torque and servo off (NSK chain: servo off; CiA-402: quick stop, a drive
+        already in fault reported, not commanded); the reason if that failed. When the rig's
+        disable stops at one drive (its link broke mid-way), every other drive is still
+        switched off on its own."""
         io = self.io
         try:
             if hasattr(io, "disable"):

@@ -190,7 +190,7 @@ def free_demo(connection: dict, period_s: float = 1e-3, zeta: float = 0.9,
 
     rig = RigDescription.from_dict(connection["rig"]) if connection.get("rig") else \
         RigDescription()
-    io = open_rig_io(rig, connection)
+    io = open_rig_io(rig, connection, period_s=period_s)
     home = np.array([[rig.joint(a, j).zero_offset_rad for j in (1, 2)]
                      for a in ("left", "right")])
     pd = design_gains(zeta, settling_time)

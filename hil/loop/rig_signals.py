@@ -1,16 +1,48 @@
 """The rig's measurement and command as symbols (the checks on them: hil.safety.RigChecks).
 
 Works with any measurement object that has the attributes of drivers.rig_io.Measurement it
-finds (q, accel, drive_alarm, enabled, seq, lost_frames); a missing one is simply not published.
+finds (q, accel, drive_alarm, enabled, seq, lost_frames, stale_frames); a missing one is
+simply not published. A drivers.rig_io.Measurement, which has them all, is copied in by one
+compiled call: the numpy calls on 2 x 2 arrays it replaces cost about 1.5 us a tick, a tenth
+of the loop's own time.
 """
 
 import numpy as np
+from numba import njit
 
 from hil.loop.symbols import SymbolTable, arm_axis_names, arm_joint_names
+
+_MEASUREMENT_ARRAYS = ("q", "accel", "drive_alarm", "enabled")
+
+
+@njit(cache=True)
+def _publish_kernel(values, i_q, i_accel, i_alarm, i_enabled, q, accel, drive_alarm, enabled):
+    """Angles and accelerations into their slots, alarms and enabled arms counted."""
+    n_alarm = 0
+    for a in range(2):
+        for j in range(2):
+            values[i_q + 2 * a + j] = q[a, j]
+            values[i_accel + 2 * a + j] = accel[a, j]
+            n_alarm += drive_alarm[a, j]
+    values[i_alarm] = n_alarm
+    values[i_enabled] = enabled[0] + enabled[1]
+
+
+@njit(cache=True)
+def all_finite(x) -> bool:
+    """True when every element of the 2-D array x is finite (no NaN, no Inf)."""
+    for a in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            if not np.isfinite(x[a, j]):
+                return False
+    return True
 
 
 class RigSignals:
     """Registers `left.q1 ... right.tau2`, `rig.*`; copies a measurement in."""
+
+    _kind = None  # the measurement type last seen, and whether it takes the compiled copy
+    _fast = False
 
     def register(self, table: SymbolTable):
         self._slots = {
@@ -25,6 +57,8 @@ class RigSignals:
         self._i_enabled = table.add("rig.enabled", description="arms with enable on (0..2)")
         self._i_seq = table.add("rig.seq", description="I/O board frame sequence number")
         self._i_lost = table.add("rig.lost_frames", description="frames lost so far")
+        self._i_stale = table.add("rig.stale_frames",
+                                  description="ticks that reused a frame (its answer was late)")
 
     def bind(self, table: SymbolTable):
         self.values = table.values
@@ -35,6 +69,14 @@ class RigSignals:
     def publish(self, m):
         """Copy a measurement into the table (every tick)."""
         v = self.values
+        if self._complete(m):
+            _publish_kernel(v, self._slots["q"].start, self._slots["accel"].start,
+                            self._i_alarm, self._i_enabled, m.q, m.accel, m.drive_alarm,
+                            m.enabled)
+            v[self._i_seq] = m.seq
+            v[self._i_lost] = m.lost_frames
+            v[self._i_stale] = getattr(m, "stale_frames", 0)
+            return
         q = getattr(m, "q", None)
         if q is not None:
             np.copyto(self.q, q)
@@ -49,6 +91,19 @@ class RigSignals:
             v[self._i_enabled] = np.count_nonzero(en)
         v[self._i_seq] = getattr(m, "seq", 0)
         v[self._i_lost] = getattr(m, "lost_frames", 0)
+        v[self._i_stale] = getattr(m, "stale_frames", 0)
+
+    def _complete(self, m) -> bool:
+        """Whether m has every array, each (2, 2) / (2,), so the compiled copy applies;
+        decided once per measurement type and kept."""
+        kind = type(m)
+        if kind is not self._kind:
+            self._kind = kind
+            self._fast = all(isinstance(getattr(m, n, None), np.ndarray)
+                             for n in _MEASUREMENT_ARRAYS) and hasattr(m, "seq") \
+                and hasattr(m, "lost_frames") and m.q.shape == m.accel.shape == \
+                m.drive_alarm.shape == (2, 2) and m.enabled.shape == (2,)
+        return self._fast
 
     def publish_tau(self, tau):
         np.copyto(self.tau, tau)
@@ -58,7 +113,7 @@ def torque_reason(tau) -> str | None:
     """Why a commanded torque cannot be written (shape or finiteness), None if it can."""
     if getattr(tau, "shape", None) != (2, 2):
         return f"torque must be a (2, 2) [arm, joint] array, got {getattr(tau, 'shape', tau)!r}"
-    if not np.isfinite(tau).all():
+    if not (all_finite(tau) if tau.dtype == np.float64 else np.isfinite(tau).all()):
         return "torque is not finite"
     return None
 

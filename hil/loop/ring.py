@@ -17,7 +17,9 @@ lost, and the reader skips ahead and reports how many. x86-64 keeps stores in pr
 (TSO), which this relies on; a weakly ordered CPU would need explicit fences.
 
 `flags` is a bit mask: FLAG_LATE (the tick started later than the lateness tolerance after its
-deadline), FLAG_OVERRUN (its compute time exceeded the period), FLAG_HELD (run held).
+deadline), FLAG_OVERRUN (its compute time exceeded the period), FLAG_HELD (run held),
+FLAG_SKIPPED (the tick started so late that the deadlines after it were skipped; the symbol
+`loop.skipped` counts them).
 """
 
 import json
@@ -39,6 +41,7 @@ N_FIXED = len(FIXED_COLUMNS)
 FLAG_LATE = 1
 FLAG_OVERRUN = 2
 FLAG_HELD = 4
+FLAG_SKIPPED = 8
 
 
 def _layout_offset(layout_len: int) -> int:

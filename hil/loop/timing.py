@@ -1,10 +1,16 @@
 """Pacing and the process's real-time set-up.
 
 Deadlines are absolute: tick k is due at t0 + k T, so a late tick does not push the later ones
-back (after a stall the loop runs the missed ticks back to back until it is on time, and every
-one of them is flagged late). The wait sleeps until `spin_s` before the deadline and spins for
-the rest, because `time.sleep` overshoots by tens to hundreds of microseconds. In lockstep the
-loop may run as fast as possible (`paced=False`): no waiting, lateness 0.
+back. When a tick starts so late that the next deadline has passed as well (the VM took the
+CPU, or a tick overran), the deadlines missed are skipped, as cyclictest does: the tick runs at
+once, the grid moves on by whole periods to the first deadline still ahead, and `skipped`
+counts the periods dropped. Running them back to back instead would compute ticks against a
+free-running plant that did not wait for them (its state barely moves between them), and
+would make one stall look like many late ticks. Tick numbers stay contiguous: after skips, a
+tick's wall time is (tick + skipped) T from t0. The wait sleeps until `spin_s` before the
+deadline and spins for the rest, because `time.sleep` overshoots by tens to hundreds of
+microseconds. In lockstep the loop may run as fast as possible (`paced=False`): no waiting,
+lateness 0.
 
 `RunGuard` collects garbage, freezes the survivors (`gc.freeze`) and turns the collector off
 for the run, so no collection pause lands in a tick. `request_realtime` asks for CPU affinity,
@@ -23,7 +29,8 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
 class Pacer:
-    """Absolute deadlines t0 + k T; `wait(k)` returns how late tick k started (ns)."""
+    """Absolute deadlines t0 + k T; `wait(k)` returns how late tick k started (ns); deadlines
+    passed while a tick was late are skipped and counted in `skipped`."""
 
     def __init__(self, period_s: float, paced: bool = True, spin_s: float = 200e-6):
         if period_s <= 0:
@@ -32,10 +39,12 @@ class Pacer:
         self.paced = paced
         self.spin_ns = round(spin_s * 1e9)
         self.t0_ns = 0
+        self.skipped = 0
 
     def start(self, delay_s: float = 0.0):
         """Tick 0 is due `delay_s` from now."""
         self.t0_ns = time.perf_counter_ns() + round(delay_s * 1e9)
+        self.skipped = 0
 
     def deadline_ns(self, tick: int) -> int:
         return self.t0_ns + tick * self.period_ns
@@ -52,7 +61,23 @@ class Pacer:
         now = time.perf_counter_ns()
         while now < deadline:
             now = time.perf_counter_ns()
-        return now - deadline
+        late = now - deadline
+        if late >= self.period_ns:
+            # Tick k+1's deadline (and maybe more) has passed too: move the grid on so that
+            # the next deadline is the first one still ahead of now.
+            missed = late // self.period_ns
+            self.t0_ns += missed * self.period_ns
+            self.skipped += missed
+        return late
+
+
+def freeze_heap():
+    """Collect, then move every surviving object to the permanent generation, which later
+    collections skip: RunGuard's collection at the start of the run then walks only what was
+    made since (tens of objects, not the whole heap: tens of ms saved between the last set-up
+    command and tick 0)."""
+    gc.collect()
+    gc.freeze()
 
 
 class RunGuard:
