@@ -380,6 +380,7 @@ class Loop:
                 if params.events:
                     self._send_events()
             held = sm.state is HELD
+            published = False
             try:
                 m = io.read()
                 self._m = m
@@ -395,6 +396,8 @@ class Loop:
                     if status != OK:
                         reason = (getattr(holder if held else ctrl, "fault_reason", "")
                                   or Status(status).name.lower())
+                    elif sig.publish_checked_tau(tau):  # finite and published: write it
+                        published = True
                     else:
                         reason = torque_reason(tau)
                         if reason is not None:
@@ -411,7 +414,8 @@ class Loop:
             except Exception as exc:
                 if status == OK or status == FINISHED:
                     status, reason = Status.FAULT, f"write failed: {type(exc).__name__}: {exc}"
-            sig.publish_tau(tau)
+            if not published:  # zero after a fault, or a torque torque_reason let through
+                sig.publish_tau(tau)
             values[i_tick] = tick
             values[i_t] = tick * period_s
             values[i_late] = lateness * 1e-3

@@ -29,6 +29,19 @@ def _publish_kernel(values, i_q, i_accel, i_alarm, i_enabled, q, accel, drive_al
 
 
 @njit(cache=True)
+def _copy_if_finite(dst, src) -> bool:
+    """dst[...] = src (2 x 2) when every element of src is finite: True; else False."""
+    for a in range(2):
+        for j in range(2):
+            if not np.isfinite(src[a, j]):
+                return False
+    for a in range(2):
+        for j in range(2):
+            dst[a, j] = src[a, j]
+    return True
+
+
+@njit(cache=True)
 def all_finite(x) -> bool:
     """True when every element of the 2-D array x is finite (no NaN, no Inf)."""
     for a in range(x.shape[0]):
@@ -107,6 +120,14 @@ class RigSignals:
 
     def publish_tau(self, tau):
         np.copyto(self.tau, tau)
+
+    def publish_checked_tau(self, tau) -> bool:
+        """Copy a finite (2, 2) float64 torque in and say True; False, nothing copied, for
+        anything else (torque_reason then says why, or that it is fine after all). One
+        compiled call instead of torque_reason's check and publish_tau's copy."""
+        if type(tau) is not np.ndarray or tau.shape != (2, 2) or tau.dtype != np.float64:
+            return False
+        return _copy_if_finite(self.tau, tau)
 
 
 def torque_reason(tau) -> str | None:
