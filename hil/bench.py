@@ -468,6 +468,23 @@ def rate_window(rate: int, seconds: float, realtime) -> dict:
 
 
 # -- lockstep ------------------------------------------------------------------------------------
+def _looped_ticks(rig, ticks: int, ring_capacity: int):
+    """The full stack through hil.loop.Loop unpaced on a lockstep stand-in: each tick's
+    wall time (us, from the controller's own clock stamps) and the loop's result."""
+    from hil.standin import open_lockstep
+
+    io, _ = open_lockstep(rig, period_s=PERIOD_S)
+    looped = FullStack(clock=np.zeros(ticks, dtype=np.int64))
+    loop = Loop(LoopParts(io, looped, close=io.close),
+                LoopConfig(period_s=PERIOD_S, paced=False, duration_s=ticks * PERIOD_S,
+                           ring_capacity=ring_capacity, capture_rows=2))
+    try:
+        result = loop.run()
+    finally:
+        loop.close(unlink=True)
+    return np.diff(looped.clock[:looped.steps]) * 1e-3, result
+
+
 def lockstep(ticks: int) -> dict:
     """Simulation speed of the full stack in lockstep (plant at its default rate) through the
     loop, unpaced as `run_setup` runs it, and bare (read, compute, write); where a tick's time
@@ -476,16 +493,14 @@ def lockstep(ticks: int) -> dict:
     from hil.standin import open_lockstep
 
     rig = RigDescription()
-    io, _ = open_lockstep(rig, period_s=PERIOD_S)
-    looped = FullStack(clock=np.zeros(ticks, dtype=np.int64))
-    loop = Loop(LoopParts(io, looped, close=io.close),
-                LoopConfig(period_s=PERIOD_S, paced=False, duration_s=ticks * PERIOD_S,
-                           ring_capacity=ticks + 64, capture_rows=2))
-    try:
-        result = loop.run()
-    finally:
-        loop.close(unlink=True)
-    loop_ticks = np.diff(looped.clock[:looped.steps]) * 1e-3
+    # The loop's own ring (LoopConfig.ring_capacity, 8192 records, reused: a recorder drains
+    # it), then a ring the size of the run, as `hil run` takes in lockstep so that its
+    # recorder may lag. Measured here: with the large ring about one tick in ten takes ~11 us
+    # longer (about one a 4 KiB page of records, although the loop touched every page before
+    # tick 0: this VM's host maps and reclaims guest memory on its own, DAMON pageout is
+    # on); with the reused ring those go after its first pass.
+    loop_ticks, result = _looped_ticks(rig, ticks, LoopConfig.ring_capacity)
+    full_ring_ticks, _ = _looped_ticks(rig, ticks, ticks + 64)
     io, standin = open_lockstep(rig, period_s=PERIOD_S)
     io.configure()
     io.start()
@@ -516,10 +531,16 @@ def lockstep(ticks: int) -> dict:
     b = {"plant_advance": np.median(plant), "standin_exchange": np.median(board),
          "rig_io_write": np.median(t_write) * 1e-3, "full_stack": np.median(t_ctrl) * 1e-3,
          "bare_tick": np.median(bare_ticks), "loop_tick": np.median(loop_ticks),
-         "bare_tick_mean": bare_ticks.mean(), "loop_tick_mean": loop_ticks.mean()}
+         "bare_tick_mean": bare_ticks.mean(), "loop_tick_mean": loop_ticks.mean(),
+         "loop_tick_full_ring": np.median(full_ring_ticks),
+         "loop_tick_full_ring_mean": full_ring_ticks.mean()}
     b["loop_overhead"] = b["loop_tick"] - b["bare_tick"]
     return {"sim_speed_x": float(PERIOD_S * 1e6 / b["loop_tick_mean"]),
-            "sim_speed_bare_x": float(PERIOD_S * 1e6 / b["bare_tick_mean"]), "sim_ticks": ticks,
+            # From the median tick: the speed without the ticks the VM's noise stretched.
+            "sim_speed_median_x": float(PERIOD_S * 1e6 / b["loop_tick"]),
+            "sim_speed_bare_x": float(PERIOD_S * 1e6 / b["bare_tick_mean"]),
+            "sim_speed_full_ring_x": float(PERIOD_S * 1e6 / b["loop_tick_full_ring_mean"]),
+            "sim_ticks": ticks,
             "sim_loop_state": result.state,
             "sim_breakdown_us": {k: round(float(v), 2) for k, v in b.items()}}
 
@@ -595,7 +616,9 @@ def table(r: dict) -> str:
                         f"{row.get('fault', '')}"))
     b = r["sim_breakdown_us"]
     lines += ["", f"lockstep, full stack, plant at 10 kHz: {r['sim_speed_x']:.1f} x real time "
-              f"through the loop, {r['sim_speed_bare_x']:.1f} x bare ({r['sim_ticks']} ticks)",
+              f"through the loop ({r['sim_speed_median_x']:.1f} x from the median tick, "
+              f"{r['sim_speed_full_ring_x']:.1f} x with a ring the size of the run), "
+              f"{r['sim_speed_bare_x']:.1f} x bare ({r['sim_ticks']} ticks)",
               "  per tick (us; medians unless _mean): "
               + ", ".join(f"{k} {v:.1f}" for k, v in b.items()),
               "", "targets:"]
