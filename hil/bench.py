@@ -495,10 +495,8 @@ def lockstep(ticks: int) -> dict:
     rig = RigDescription()
     # The loop's own ring (LoopConfig.ring_capacity, 8192 records, reused: a recorder drains
     # it), then a ring the size of the run, as `hil run` takes in lockstep so that its
-    # recorder may lag. Measured here: with the large ring about one tick in ten takes ~11 us
-    # longer (about one a 4 KiB page of records, although the loop touched every page before
-    # tick 0: this VM's host maps and reclaims guest memory on its own, DAMON pageout is
-    # on); with the reused ring those go after its first pass.
+    # recorder may lag (more memory written per tick; on this VM the two differ by less than
+    # the run-to-run noise).
     loop_ticks, result = _looped_ticks(rig, ticks, LoopConfig.ring_capacity)
     full_ring_ticks, _ = _looped_ticks(rig, ticks, ticks + 64)
     io, standin = open_lockstep(rig, period_s=PERIOD_S)

@@ -332,7 +332,9 @@ class Loop:
         for part in (self.controller, self.holder):
             if hasattr(part, "warmup"):
                 part.warmup(m)
-        self.ring.prefault()
+        refused = self.ring.prefault()
+        if refused:
+            self.realtime_report.refused.append(f"trace ring: {refused}")
         for _ in range(3):
             self.signals.publish(m)
             RigChecks(self.checks.limits).check(m)

@@ -89,9 +89,11 @@ class TraceRing:
         """Name the writer process (the loop), whose death readers watch for."""
         self._header[H_PID] = os.getpid() if pid is None else pid
 
-    def prefault(self):
-        """Touch every page now (and lock it with mlockall), so no tick takes a page fault."""
+    def prefault(self) -> str | None:
+        """Touch every page now and lock them (hil.loop.shm.lock_pages), so no tick takes a
+        page fault; None, or why the lock was refused (the pages are touched anyway)."""
         self.data[:, 1:] = 0.0
+        return shm.lock_pages(self.data)
 
     def publish(self, tick: int, t: float, compute_us: float, lateness_us: float, flags: int,
                 values: np.ndarray):

@@ -8,9 +8,13 @@ explicit: the process that spawned the loop (the service, the runner, a test fix
 the segments by name (`unlink_prefix`) once the recorder has drained them.
 """
 
+import ctypes
+import ctypes.util
 import os
 import secrets
 from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
 
 SHM_DIR = "/dev/shm"
 
@@ -77,3 +81,16 @@ def unlink_prefix(prefix: str) -> list[str]:
 def new_prefix(stem: str = "hil") -> str:
     """A fresh name prefix for one run's segments, e.g. `hil_3f9a1c2e`."""
     return f"{stem}_{secrets.token_hex(4)}"
+
+
+def lock_pages(array: np.ndarray) -> str | None:
+    """Lock an array's pages in memory (mlock): its writes in a tick then never fault, also
+    where the machine reclaims pages by itself (DAMON pageout runs in this VM). Measured here
+    writing 30 000 records of a 7.9 MB segment touched beforehand: 17-192 of the writes took
+    more than 5 us unlocked, 8 locked. None when locked, else why not (RLIMIT_MEMLOCK); the
+    pages stay usable either way. munmap releases the lock."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.mlock(ctypes.c_void_p(array.ctypes.data), ctypes.c_size_t(array.nbytes)) == 0:
+        return None
+    err = ctypes.get_errno()
+    return f"mlock of {array.nbytes} bytes refused: {os.strerror(err)} (errno {err})"
