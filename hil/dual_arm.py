@@ -70,9 +70,14 @@ def virtual_forces(x, xd, coupling, grasped, obstacles, f_v):
     line, nearest only)."""
     f_v[:] = 0.0
     if grasped and (coupling[0] > 0.0 or coupling[1] > 0.0):
-        spring = string_force if coupling[5] != 0.0 else inter_arm_force
-        fx, fy = spring(x[0, 0], x[0, 1], x[1, 0], x[1, 1], xd[0, 0], xd[0, 1], xd[1, 0],
-                        xd[1, 1], coupling[0], coupling[1], coupling[2])
+        # Two calls, not one through a chosen function: a function as a value is an
+        # experimental numba feature (it warns on every compile).
+        args = (x[0, 0], x[0, 1], x[1, 0], x[1, 1], xd[0, 0], xd[0, 1], xd[1, 0], xd[1, 1],
+                coupling[0], coupling[1], coupling[2])
+        if coupling[5] != 0.0:
+            fx, fy = string_force(*args)
+        else:
+            fx, fy = inter_arm_force(*args)
         if coupling[3] != 0.0:
             f_v[0, 0] += fx
             f_v[0, 1] += fy
