@@ -315,23 +315,19 @@ def free_loop_window(io, seconds: float, period_s: float, realtime) -> dict:
 
 def _skipped(records, columns, result) -> int:
     """Deadlines the loop skipped after a stall: the cumulative `loop.skipped` of the last
-    record; 0 from a loop that runs missed ticks back to back instead (no such column)."""
-    if "loop.skipped" in columns and len(records):
+    record (the loop's result when the window has none)."""
+    if len(records):
         return int(records[-1, columns.index("loop.skipped")])
-    return int(getattr(result, "skipped", 0) or 0)
+    return result.skipped
 
 
 def _stale_frames(records, columns) -> int:
     """Ticks of this window that used the tick before's frame again: the growth of the
-    cumulative `rig.stale_frames` (it counts from the I/O's opening), or, from a loop that
-    does not publish it, the ticks whose `rig.seq` repeats the tick before's."""
+    cumulative `rig.stale_frames` (it counts from the I/O's opening)."""
     if len(records) < 2:
         return 0
-    if "rig.stale_frames" in columns:
-        col = records[:, columns.index("rig.stale_frames")]
-        return int(col[-1] - col[0])
-    seq = records[:, columns.index("rig.seq")]
-    return int(np.count_nonzero(np.diff(seq) == 0))
+    col = records[:, columns.index("rig.stale_frames")]
+    return int(col[-1] - col[0])
 
 
 def _bridge_stats(io) -> dict:

@@ -12,6 +12,7 @@ import pytest
 
 from drivers.rig import RigDescription
 from hil import bench, cyclictest
+from hil.loop.core import LoopResult
 from hil.standin import open_lockstep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +83,7 @@ def test_the_table_renders_every_section(report):
         assert heading in text
 
 
-def test_skipped_deadlines_and_stale_frames_come_from_the_trace_or_a_fallback():
+def test_skipped_deadlines_and_stale_frames_come_from_the_trace():
     columns = ["seq", "tick", "t", "compute_us", "lateness_us", "flags", "rig.seq",
                "rig.stale_frames", "loop.skipped"]
     records = np.array([[k, k, k * 1e-3, 0, 0, 0, seq, stale, skip] for k, (seq, stale, skip)
@@ -90,11 +91,10 @@ def test_skipped_deadlines_and_stale_frames_come_from_the_trace_or_a_fallback():
                        dtype=np.float64)
     assert bench._skipped(records, columns, None) == 3
     assert bench._stale_frames(records, columns) == 2  # grown within the window
-    # A trace without the columns: the loop's result, and the ticks whose seq repeats.
-    old = [c for c in columns if c not in ("rig.stale_frames", "loop.skipped")]
-    records = records[:, [columns.index(c) for c in old]]
-    assert bench._skipped(records, old, object()) == 0
-    assert bench._stale_frames(records, old) == 2
+    # A window without records: the loop's own count.
+    empty = records[:0]
+    assert bench._skipped(empty, columns, LoopResult(state="done", ticks=0, skipped=4)) == 4
+    assert bench._stale_frames(empty, columns) == 0
 
 
 def test_the_full_stack_closes_the_loop_on_the_lockstep_stand_in():
