@@ -2,38 +2,13 @@
 ring beside the trace, in the .htr format that load_trace reads; none after a normal stop."""
 
 import numpy as np
-import pytest
+from loop_wrappers import Scripted
 
 from hil.flight_record import flight_path, write_flight_record
-from hil.loop import shm
 from hil.loop.core import Loop, LoopConfig, LoopParts, Status
 from hil.loop.joint_pd import lockstep_demo
 from hil.loop.recorder import load_trace
 from hil.loop.ring import RingReader
-
-
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hilflight")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
-
-
-class FaultAt:
-    def __init__(self, inner, k):
-        self.inner, self.k = inner, k
-        self.fault_reason = ""
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def step(self, tick, m):
-        tau, status = self.inner.step(tick, m)
-        if tick == self.k:
-            self.fault_reason = "told to"
-            return tau, Status.FAULT
-        return tau, status
 
 
 def test_flight_path_sits_beside_the_trace():
@@ -44,7 +19,12 @@ def test_flight_path_sits_beside_the_trace():
 def test_a_fault_writes_the_last_seconds_of_every_symbol(prefix, tmp_path):
     parts = lockstep_demo(seed=3, target_offset=[[0.2, 0.0], [0.0, -0.2]])
     path = tmp_path / "trace.flight.htr"
-    loop = Loop(LoopParts(parts.io, FaultAt(parts.controller, 1234), parts.holder, parts.close),
+    def told_to(tau, status):
+        wrapped.fault_reason = "told to"
+        return tau, Status.FAULT
+
+    wrapped = Scripted(parts.controller, {1234: told_to})
+    loop = Loop(LoopParts(parts.io, wrapped, parts.holder, parts.close),
                 LoopConfig(paced=False, duration_s=3.0, flight_record_path=str(path),
                            flight_record_s=0.5), prefix=prefix)
     try:

@@ -4,57 +4,14 @@ import time
 
 import numpy as np
 import pytest
+from loop_wrappers import Scripted, WriteLog
 
 from hil.control.pd import pd_torque
-from hil.loop import shm
 from hil.loop.core import Loop, LoopConfig, LoopParts, Status
 from hil.loop.joint_pd import lockstep_demo
 from hil.loop.ring import FLAG_HELD, RingReader
 from hil.loop.symbols import arm_joint_names
 from hil.loop.timing import Pacer, Realtime, RealtimeRequest
-
-
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
-
-
-class Scripted:
-    """Wraps a controller: at given ticks does something (send a command, return a status,
-    raise); every other attribute is the wrapped controller's."""
-
-    def __init__(self, inner, script):
-        self.inner = inner
-        self.script = script
-        self.fault_reason = ""
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def step(self, tick, m):
-        tau, status = self.inner.step(tick, m)
-        action = self.script.get(tick)
-        if action is not None:
-            return action(tau, status)
-        return tau, status
-
-
-class WriteLog:
-    """Wraps the rig I/O and keeps every torque written."""
-
-    def __init__(self, io):
-        self.io = io
-        self.writes = []
-
-    def __getattr__(self, name):
-        return getattr(self.io, name)
-
-    def write(self, tau):
-        self.writes.append(np.array(tau, dtype=float))
-        return self.io.write(tau)
 
 
 def trace(loop):

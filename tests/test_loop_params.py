@@ -5,20 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from hil.loop import shm
 from hil.loop.core import Loop, LoopConfig
 from hil.loop.joint_pd import lockstep_demo
 from hil.loop.params import ParamGroup, ParamSchedule
 from hil.loop.ring import RingReader
 from hil.loop.symbols import SymbolTable
-
-
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
 
 
 def spd(cand):

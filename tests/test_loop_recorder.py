@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 
-from hil.loop import shm
 from hil.loop.core import LoopConfig
 from hil.loop.process import LoopProcess
 from hil.loop.recorder import (
@@ -23,14 +22,6 @@ from hil.loop.ring import FLAG_LATE, RingReader
 from hil.loop.states import RunState
 
 FACTORY = "hil.loop.joint_pd:lockstep_demo"
-
-
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
 
 
 @pytest.fixture

@@ -13,14 +13,6 @@ from hil.loop.ring import FIXED_COLUMNS, RingReader, TraceRing
 from hil.loop.symbols import SymbolTable
 
 
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
-
-
 def make_table(n=3):
     t = SymbolTable()
     for i in range(n):

@@ -12,14 +12,6 @@ from hil.loop import shm
 from hil.loop.symbols import SymbolTable, arm_joint_names
 
 
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
-
-
 def table_with_symbols():
     t = SymbolTable()
     t.add("loop.tick", description="tick")

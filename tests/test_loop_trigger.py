@@ -3,17 +3,8 @@
 import numpy as np
 import pytest
 
-from hil.loop import shm
 from hil.loop.symbols import SymbolTable
 from hil.loop.trigger import CaptureReader, Trigger, TriggerConfig
-
-
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
 
 
 def make(rows=5000, shm_name=None):

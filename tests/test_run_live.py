@@ -39,14 +39,6 @@ REFUSED = [  # (group, what the reason must say)
 ]
 
 
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hiltest")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
-
-
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
     """One spawned lockstep loop of BASE: while armed, the refused groups, the group at AT and

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from loop_wrappers import Scripted, WriteLog
 
 import hil.standin
 from drivers.bridge import BridgeBoard
@@ -33,29 +34,6 @@ from hil.standin import open_lockstep, standin_config
 
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 TAU = arm_joint_names("tau")
-
-
-@pytest.fixture
-def prefix():
-    p = shm.new_prefix("hilsafe")
-    yield p
-    leaked = shm.unlink_prefix(p)
-    assert not leaked, f"leaked shared memory: {leaked}"
-
-
-class WriteLog:
-    """The rig I/O, keeping every torque written."""
-
-    def __init__(self, io):
-        self.io = io
-        self.writes = []
-
-    def __getattr__(self, name):
-        return getattr(self.io, name)
-
-    def write(self, tau):
-        self.writes.append(np.array(tau, dtype=float))
-        return self.io.write(tau)
 
 
 def can_rig() -> RigDescription:
@@ -239,26 +217,15 @@ def test_nan_in_a_live_gain_is_refused_and_changes_nothing(prefix, tmp_path):
     assert result.state == "done" and result.param_log == []
 
 
-class NanAt:
-    """The joint PD, whose torque divides by a gain that is zero from tick k on."""
-
-    def __init__(self, inner, k):
-        self.inner, self.k = inner, k
-        self.fault_reason = ""
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def step(self, tick, m):
-        tau, status = self.inner.step(tick, m)
-        gain = np.float64(0.0 if tick >= self.k else 1.0)
+def test_nan_made_inside_the_controller_is_caught_the_same_tick(prefix, tmp_path):
+    parts, standin = joint_pd_parts([])
+    def divide_by_a_zero_gain(tau, status):  # the joint PD's torque over a gain now zero
+        gain = np.float64(0.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             return tau * (gain / gain), status
 
-
-def test_nan_made_inside_the_controller_is_caught_the_same_tick(prefix, tmp_path):
-    parts, standin = joint_pd_parts([])
-    parts = LoopParts(parts.io, NanAt(parts.controller, 123), parts.holder, parts.close)
+    parts = LoopParts(parts.io, Scripted(parts.controller, {123: divide_by_a_zero_gain}),
+                      parts.holder, parts.close)
     result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.0)
     assert result.fault_tick == 123 and result.fault_reason == "torque is not finite"
     assert np.all(writes[123] == 0) and np.any(writes[122] != 0)
