@@ -140,9 +140,6 @@ class RigIO:
         self._drive_counts = np.zeros(len(self._joints), dtype=np.int64)
         self.measurement = Measurement()
         self.frame: BoardFrame | None = None
-        # The board's non-blocking look for an answer that missed its exchange's budget
-        # (drivers.bridge.BridgeBoard.refresh); a lockstep board always answers at once.
-        self._refresh = getattr(board, "refresh", None)
         self._repeat = False  # the last write got the frame before it again
         self._timed = hasattr(board, "rx_time")  # the board says when its answers came
         if self._timed:
@@ -234,7 +231,7 @@ class RigIO:
         `stale_frames`."""
         if self._repeat:
             self._repeat = False
-            frame = self._refresh() if self._refresh is not None else None
+            frame = self.board.refresh()  # an answer that missed the exchange's budget
             if frame is not None:
                 self._receive(frame)
             else:

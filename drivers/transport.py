@@ -46,6 +46,12 @@ class BoardTransport(ABC):
     @abstractmethod
     def _exchange(self, dac_codes: np.ndarray) -> BoardFrame: ...
 
+    def refresh(self) -> BoardFrame | None:
+        """The answer to the last frame sent, when the exchange gave up waiting for it and it
+        has come since; never waits. A board that always answers within its exchange
+        (lockstep) has none to give."""
+        return None
+
     closed = False
 
     def close(self):
