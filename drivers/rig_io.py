@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 from drivers.accel import ACC_FIELDS, AccelChannel, accel_convert
+from drivers.compiled import Pinned
 from drivers.encoder import ENC_FIELDS, EncoderChannel, encoder_update
 from drivers.errors import DriveAlarmError, DriverError
 from drivers.rig import ARMS, N_DAC, RigDescription
@@ -140,12 +141,19 @@ class RigIO:
         self._drive_counts = np.zeros(len(self._joints), dtype=np.int64)
         self.measurement = Measurement()
         self.frame: BoardFrame | None = None
+        self._seq: int | None = None  # the seq of the frame in use
         self._repeat = False  # the last write got the frame before it again
         self._timed = hasattr(board, "rx_time")  # the board says when its answers came
         if self._timed:
             self.measurement.frame_age_s = 0.0
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
         self.clamped = 0  # ticks where a command exceeded a torque limit
+        # command_kernel without numba's per-call dispatch (drivers.compiled), while write
+        # is given the torque array it was pinned for.
+        self._command_pin, self._commanded = Pinned(command_kernel), None
+        # convert_kernel likewise, while the frame's arrays (the same every tick in lockstep;
+        # new ones from the bridge) and the measurement's are the ones it was pinned for.
+        self._convert_pin, self._converted = Pinned(convert_kernel), (None,) * 6
 
     # -- set-up ---------------------------------------------------------------------------
     def configure(self) -> dict:
@@ -244,10 +252,16 @@ class RigIO:
     def write(self, tau: np.ndarray) -> Measurement:
         """Command joint torques (N m, [arm, joint]) for the next period, clamped to the
         description's limits; the board's answer becomes the next measurement."""
-        tau = np.asarray(tau, dtype=np.float64)
-        if tau.shape != (2, 2):
-            raise ValueError(f"tau must be [arm, joint] of shape (2, 2), got {tau.shape}")
-        clamped = command_kernel(tau, self._joint_table, self._codes, self._drive_tau)
+        if tau is not self._commanded:  # a torque array not seen before: check it
+            given = tau
+            tau = np.asarray(tau, dtype=np.float64)
+            if tau.shape != (2, 2):
+                raise ValueError(f"tau must be [arm, joint] of shape (2, 2), got {tau.shape}")
+            # watched only when it is the caller's own array (not a converted copy)
+            self._command, (self._commanded,) = self._command_pin.for_args(
+                (tau if given is tau else None,), tau, self._joint_table, self._codes,
+                self._drive_tau)
+        clamped = self._command(tau, self._joint_table, self._codes, self._drive_tau)
         if clamped < 0:
             raise ValueError(f"torque command is not a number: {tau.tolist()}")
         self.clamped += clamped
@@ -259,19 +273,19 @@ class RigIO:
             # must have applied their new targets by then.
             self._feedback = self.cia402.sync()
         frame = self.board.exchange(self._codes)
-        self._repeat = self.frame is not None and frame.seq == self.frame.seq
+        self._repeat = self._seq is not None and frame.seq == self._seq
         self._receive(frame)
         return self.measurement
 
     def _receive(self, frame: BoardFrame):
         m = self.measurement
-        if self.frame is not None:
-            gap = (frame.seq - self.frame.seq) % 65536
+        if self._seq is not None:  # kept as a number: the transport may reuse the frame
+            gap = (frame.seq - self._seq) % 65536
             m.lost_frames += max(0, gap - 1)
             if gap and self._timed:
                 m.frame_age_s = 0.0
         self.frame = frame
-        m.seq = frame.seq
+        m.seq = self._seq = frame.seq
         self._convert()
 
     def _convert(self):
@@ -280,9 +294,17 @@ class RigIO:
             for k, j in enumerate(self._joints):
                 if j.drive == "cia402":
                     self._drive_counts[k] = self._feedback[j.axis].position_counts
-        convert_kernel(f.counters, f.adc, f.status, self._drive_counts, self._joint_table,
-                       self._encoder_table, self._accel_table, m.q, m.accel, m.drive_alarm,
-                       m.enabled)
+        counters, adc, q, accel, alarm, enabled = (f.counters, f.adc, m.q, m.accel,
+                                                   m.drive_alarm, m.enabled)
+        s_counters, s_adc, s_q, s_accel, s_alarm, s_enabled = self._converted
+        if (counters is not s_counters or adc is not s_adc or q is not s_q
+                or accel is not s_accel or alarm is not s_alarm or enabled is not s_enabled):
+            self._convert_kernel, self._converted = self._convert_pin.for_args(
+                (counters, adc, q, accel, alarm, enabled), counters, adc, 0, self._drive_counts,
+                self._joint_table, self._encoder_table, self._accel_table, q, accel, alarm,
+                enabled)
+        self._convert_kernel(counters, adc, f.status, self._drive_counts, self._joint_table,
+                             self._encoder_table, self._accel_table, q, accel, alarm, enabled)
         if self.cia402 is not None:
             for k, j in enumerate(self._joints):
                 if j.drive == "cia402":

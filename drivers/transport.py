@@ -21,7 +21,9 @@ from drivers.errors import TransportError
 
 @dataclass
 class BoardFrame:
-    """One frame up from the I/O board (register values at the end of a tick)."""
+    """One frame up from the I/O board (register values at the end of a tick). A transport
+    may update one frame object in place on every exchange (LockstepBoard): a consumer
+    uses it before the next exchange and keeps what it needs later (the seq) as values."""
 
     seq: int  # 16-bit sequence number, +1 per frame
     counters: np.ndarray  # raw 24-bit counter values
@@ -80,18 +82,24 @@ class DriveChain(ABC):
 
 
 class LockstepBoard(BoardTransport):
-    """Direct call into a stand-in object that has `exchange(codes) -> sample`.
+    """Direct call into a stand-in object that has `exchange_frame(codes) -> (seq, status)`
+    and the frame's registers as arrays `frame_counters`, `frame_adc`.
 
     The stand-in is stepped by exactly one control period per exchange, so a run is
     deterministic for a seed. drivers/ never imports the stand-in: the caller hands it in.
+    The frame is one object, updated in place by every exchange: its arrays are the
+    stand-in's own (no copy, no allocation per tick; RigIO converts them at once).
     """
 
     def __init__(self, standin):
         self._standin = standin
+        self._frame = BoardFrame(seq=0, counters=standin.frame_counters,
+                                 adc=standin.frame_adc, status=0)
 
     def _exchange(self, dac_codes):
-        s = self._standin.exchange(dac_codes)
-        return BoardFrame(seq=s.seq, counters=s.counters, adc=s.adc, status=s.status)
+        f = self._frame
+        f.seq, f.status = self._standin.exchange_frame(dac_codes)
+        return f
 
 
 class LockstepChain(DriveChain):

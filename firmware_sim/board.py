@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import can
 import canopen
 import numpy as np
-from numba import njit
+from numba import njit, typeof
 
 from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.drive import (
@@ -84,7 +84,9 @@ BOARD_FIELDS = (("dac", np.int64, (N_DAC,)),  # DAC codes held on the outputs
                 ("n_accel", np.int64, ()),
                 ("vibration", np.float64, (2,)),  # structural vibration: m/s^2, Hz
                 ("antialias", np.bool_, ()),  # the anti-aliasing filter in the chain
-                ("counters", np.uint32, (N_COUNTERS,)), ("adc", np.int16, (N_ADC,)))
+                ("counters", np.uint32, (N_COUNTERS,)), ("adc", np.int16, (N_ADC,)),
+                # the frame's registers: the latched ones, then any injected sensor faults
+                ("frame_counters", np.uint32, (N_COUNTERS,)), ("frame_adc", np.int16, (N_ADC,)))
 BOARD_DTYPE = np.dtype(list(BOARD_FIELDS), align=True)
 
 
@@ -281,6 +283,8 @@ def tick_kernel(plant, board, enabled, h, n_sub, hist, noise, noise_row, t_end, 
     _accelerometers(plant[0].P, hist, n_sub, accel, volts, noise, noise_row, b.vibration, t_end,
                     duration, sos, zi, b.antialias)
     _latch(q, volts, accel, nsk, b.counters, b.adc)
+    b.frame_counters[:] = b.counters
+    b.frame_adc[:] = b.adc
     raised = nsk_supervise(q, plant[0].qd, drives, nsk, duration)
     return raised, nsk_alarm_outputs(drives, nsk)
 
@@ -349,6 +353,8 @@ class StandIn:
                                   dtype=np.float64).reshape(-1, ACC_FIELDS)
         self._volts = board["volts"][:len(cfg.accels)]
         self._counters, self._adc = board["counters"], board["adc"]
+        self.frame_counters, self.frame_adc = board["frame_counters"], board["frame_adc"]
+        self._dac_source = None  # the caller's DAC array last checked by set_dac
         self._noise = np.zeros((0, len(cfg.accels)))
         self._noise_at = 0
         self._span = (None,)  # (duration, its integration steps, their length, their sum)
@@ -360,7 +366,16 @@ class StandIn:
         latch_registers(self.plant.q, self._volts, self._accel, self._nsk, self._counters,
                         self._adc)
         self._alarm_bits = self._alarm_outputs()
-        self.last = self._sample()
+        self.frame_counters[:] = self._counters
+        self.frame_adc[:] = self._adc
+        self._frame()
+        # tick_kernel through the entry point of its one compilation: every argument is the
+        # stand-in's own, of a kind fixed here, so numba's per-call dispatch (typing twelve
+        # arguments every tick, about 0.4 us) is not needed (docs/bench.md, "Pinned calls").
+        n = self.plant.substeps(period_s)
+        self._tick_kernel = tick_kernel.compile(tuple(typeof(a) for a in (
+            self.plant.record, self._board, 0, 0.0, n, self.plant.history(n), self._noise, 0,
+            0.0, 0.0, self._filter.sos, self._filter.state)))
 
     def _new_drive(self, w: JointWiring, on_nsk: list[JointWiring]):
         """The drive of joint w: an NSK drive on its row of the drives' table, or a CiA-402
@@ -396,12 +411,24 @@ class StandIn:
         self.set_dac(dac_codes)
         return self.tick()
 
+    def exchange_frame(self, dac_codes) -> tuple[int, int]:
+        """`exchange` without the copy, for a host in this process (lockstep): the new
+        frame's (seq, status); its counter values and ADC codes are in `frame_counters` and
+        `frame_adc`, the stand-in's own arrays, overwritten by the next tick."""
+        self.set_dac(dac_codes)
+        self._tick_frame()
+        return self._seq, self._status
+
     def set_dac(self, dac_codes):
         """Hold these DAC codes on the outputs from now on."""
-        codes = np.asarray(dac_codes, dtype=np.int64)
-        if codes.shape != (N_DAC,):
-            raise ValueError(f"dac_codes must have {N_DAC} channels, got shape {codes.shape}")
-        self._dac[...] = codes
+        if dac_codes is not self._dac_source:  # checked once while the caller reuses it
+            codes = np.asarray(dac_codes, dtype=np.int64)
+            if codes.shape != (N_DAC,):
+                raise ValueError(f"dac_codes must have {N_DAC} channels, got shape "
+                                 f"{codes.shape}")
+            self._dac_source = dac_codes if codes is dac_codes else None
+            dac_codes = codes
+        self._dac[...] = dac_codes
 
     @property
     def dac(self) -> np.ndarray:
@@ -410,9 +437,25 @@ class StandIn:
 
     def tick(self) -> BoardSample:
         """Run one period with the present outputs; latch and return the new registers."""
-        self.step(self.period_s)
-        self.last = self._sample()
+        self._tick_frame()
         return self.last
+
+    def _tick_frame(self):
+        self.step(self.period_s)  # its compiled tick latches the frame's registers
+        self._frame()
+
+    def _frame(self):
+        """The frame's injected sensor faults, status word and seq (after the latch)."""
+        if self.faults.faults:
+            self._sensor_faults(self.frame_counters, self.frame_adc)
+        self._status = self._alarm_bits | self._enabled_arms() << STATUS_ENABLE_BIT0
+        self._seq = (self._seq + 1) & 0xFFFF
+
+    @property
+    def last(self) -> BoardSample:
+        """The registers of the last frame (a copy)."""
+        return BoardSample(self._seq, self.frame_counters.copy(), self.frame_adc.copy(),
+                           self._status)
 
     def enabled(self, arm: int) -> bool:
         """The arm's enable input (e-stop chain closed), after injected faults."""
@@ -453,7 +496,7 @@ class StandIn:
         enabled = self._enabled_arms()
         if self._cia402:
             self._cia402_torques(self._tau_cmd, enabled)
-        raised, self._alarm_bits = tick_kernel(
+        raised, self._alarm_bits = self._tick_kernel(
             plant.record, self._board, enabled, h, n, plant.history(n), noise, row,
             plant.t + nh, float(duration), self._filter.sos, self._filter.state)
         plant.t += nh
@@ -516,14 +559,6 @@ class StandIn:
         else:
             block[len(rest):] = 0.0
         return 0
-
-    def _sample(self) -> BoardSample:
-        counters, adc = self._counters.copy(), self._adc.copy()
-        if self.faults.faults:
-            self._sensor_faults(counters, adc)
-        status = self._alarm_bits | self._enabled_arms() << STATUS_ENABLE_BIT0
-        self._seq = (self._seq + 1) & 0xFFFF
-        return BoardSample(self._seq, counters, adc, status)
 
     def _sensor_faults(self, counters, adc):
         """Injected counter slips and ADC saturation, in place."""

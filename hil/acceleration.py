@@ -28,6 +28,7 @@ observer sees its perturbation one tick ahead. See docs/estimation.md.
 import numpy as np
 from numba import njit
 
+from drivers.compiled import Pinned
 from hil.control.packed import field, pack, starts
 from hil.filters import biquad_step, butterworth2
 
@@ -77,10 +78,18 @@ class SecondDifference:
         self._q1, self._q2 = views["q1"], views["q2"]
         self.filt_state, self.qd, self.qdd = views["filt_state"], views["qd"], views["qdd"]
         self._seen = 0
+        # The compiled update without numba's per-call dispatch (drivers.compiled), while
+        # update is given the q it was pinned for.
+        self._pin = Pinned(second_difference_kernel)
+        self._q = None
+        self._kernel = second_difference_kernel
 
     def update(self, q, accel=None, tau_applied=None):
         """Feed the measured angles of this tick (rad); the other readings are not used."""
-        second_difference_kernel(q, self._state, self._seen, self.period_s, self.filt)
+        if q is not self._q:
+            self._kernel, (self._q,) = self._pin.for_args((q,), q, self._state, 0,
+                                                          self.period_s, self.filt)
+        self._kernel(q, self._state, self._seen, self.period_s, self.filt)
         self._seen = min(self._seen + 1, 2)
 
 

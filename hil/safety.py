@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers.compiled import Pinned
 from hil import safety_kernels as sk
 from hil.collision import LinkGeometry, arm_clearance, obstacle_clearance
 
@@ -179,6 +180,10 @@ class RigChecks:
             if j.drive == "cia402"}
         self._kind = None  # the measurement type last seen, and whether it is all arrays
         self._arrays = False
+        # measurement_fault without numba's per-call dispatch (drivers.compiled), while it
+        # is given the arrays it was pinned for.
+        self._fault_pin, self._measured = Pinned(sk.measurement_fault), (None,) * 3
+        self._rail_pin, self._railed = Pinned(sk.adc_at_rail), None
 
     def check(self, m) -> tuple[str, str] | None:
         """(reason, detail) of the first failed check on measurement m, or None.
@@ -187,7 +192,12 @@ class RigChecks:
         compiled call (hil.safety_kernels), in the order below; another measurement object
         by the same checks on whatever fields it has."""
         if self._all_arrays(m):
-            code, a, j = sk.measurement_fault(m.enabled, m.drive_alarm, m.q)
+            enabled, alarm, q = m.enabled, m.drive_alarm, m.q
+            s_enabled, s_alarm, s_q = self._measured
+            if enabled is not s_enabled or alarm is not s_alarm or q is not s_q:
+                self._measurement_fault, self._measured = self._fault_pin.for_args(
+                    (enabled, alarm, q), enabled, alarm, q)
+            code, a, j = self._measurement_fault(enabled, alarm, q)
             if code == sk.ENABLE_OPEN:
                 return "estop", f"{ARM_NAMES[a]} enable input open"
             if code == sk.DRIVE_ALARM:
@@ -274,7 +284,11 @@ class RigChecks:
         frame = getattr(self._io, "frame", None) if len(self._adc) else None
         if frame is None:
             return None
-        ch = sk.adc_at_rail(frame.adc, self._adc, *ADC_RAILS)
+        adc = frame.adc
+        if adc is not self._railed:  # the same array every tick in lockstep
+            self._adc_at_rail, (self._railed,) = self._rail_pin.for_args(
+                (adc,), adc, self._adc, *ADC_RAILS)
+        ch = self._adc_at_rail(adc, self._adc, *ADC_RAILS)
         if ch >= 0:
             return "sensor_saturated", f"ADC channel {ch} at full scale ({frame.adc[ch]})"
         return None

@@ -35,6 +35,7 @@ of isotropic K, B on the straight line from start to target).
 import numpy as np
 from numba import njit
 
+from drivers.compiled import Pinned
 from hil.control.packed import field, pack, starts
 from hil.kinematics import fk, jacobian, jdot_qd
 from hil.model import (
@@ -269,6 +270,10 @@ class ImpedanceController:
         self.comp = np.array([1.0 if compensation.get(t, True) else 0.0
                               for t in COMPENSATION_TERMS])
         self._zero = np.zeros((2, 2))
+        # The compiled law without numba's per-call dispatch (drivers.compiled), while
+        # update is given the arrays it was pinned for.
+        self._pin = Pinned(type(self).kernel)
+        self._inputs = (None,) * 7
         self._kernel = type(self).kernel
 
     def update(self, q, qd, x_d, xd_d=None, f_ext=None, f_v=None) -> np.ndarray:
@@ -276,8 +281,17 @@ class ImpedanceController:
         f_ext: force each end-effector exerts on its environment, f_v: virtual force on it
         (N, base frame). Missing inputs are zero."""
         z = self._zero
-        self._kernel(self._state, self.comp, q, qd, x_d, z if xd_d is None else xd_d,
-                     z if f_ext is None else f_ext, z if f_v is None else f_v)
+        xd_d = z if xd_d is None else xd_d
+        f_ext = z if f_ext is None else f_ext
+        f_v = z if f_v is None else f_v
+        comp = self.comp  # an attribute others may replace (hil.setup_controller)
+        s_c, s_q, s_qd, s_x, s_xd, s_f, s_fv = self._inputs
+        if (q is not s_q or qd is not s_qd or x_d is not s_x or xd_d is not s_xd
+                or f_ext is not s_f or f_v is not s_fv or comp is not s_c):
+            self._kernel, self._inputs = self._pin.for_args(
+                (comp, q, qd, x_d, xd_d, f_ext, f_v), self._state, comp, q, qd, x_d, xd_d,
+                f_ext, f_v)
+        self._kernel(self._state, comp, q, qd, x_d, xd_d, f_ext, f_v)
         return self.tau
 
 

@@ -30,6 +30,7 @@ motion is the mean acceleration of the last two periods, so it is paired with
 import numpy as np
 from numba import njit
 
+from drivers.compiled import Pinned
 from hil.control.impedance import COMP_INERTIA
 from hil.control.packed import field, pack, starts
 from hil.control.predictor import HISTORY, am_predict_correct, push_history
@@ -130,6 +131,11 @@ class PerturbationObserver:
         self.comp = np.asarray(comp, dtype=np.float64)
         self.gain = float(gain)
         self.predictor = bool(predictor)
+        # The compiled update without numba's per-call dispatch (drivers.compiled), while
+        # update is given the arrays it was pinned for.
+        self._pin = Pinned(observer_update)
+        self._inputs = (None,) * 4
+        self._update = observer_update
 
     def update(self, q, qdd_meas, qdd_c) -> np.ndarray:
         """Observer torque (N m, [arm, joint]) to add to the controller's for this tick.
@@ -137,5 +143,11 @@ class PerturbationObserver:
         q: measured angles; qdd_meas: joint-acceleration estimate (see `lag`); qdd_c: the
         controller's commanded joint acceleration of this tick (rad/s^2).
         """
-        observer_update(self._state, self.comp, self.gain, self.predictor, q, qdd_meas, qdd_c)
+        comp = self.comp  # an attribute others may replace (hil.setup_controller)
+        s_comp, s_q, s_meas, s_qdd_c = self._inputs
+        if q is not s_q or qdd_meas is not s_meas or qdd_c is not s_qdd_c or comp is not s_comp:
+            self._update, self._inputs = self._pin.for_args(
+                (comp, q, qdd_meas, qdd_c), self._state, comp, self.gain, self.predictor, q,
+                qdd_meas, qdd_c)
+        self._update(self._state, comp, self.gain, self.predictor, q, qdd_meas, qdd_c)
         return self.tau

@@ -18,6 +18,7 @@ est.<arm>.qdd<j>_pred (the feed); ident.<arm>.joint<j>.phi<i> when identificatio
 import numpy as np
 from numba import njit
 
+from drivers.compiled import Pinned
 from drivers.rig import ARMS, RigDescription
 from hil.control.packed import field
 from hil.estimation.accel_from_accelerometer import AccelerometerAcceleration, accelerometer_step
@@ -251,6 +252,11 @@ class EstimatorBank:
             raise ValueError(f"values: must be a float64 block of {size} entries")
         self.index = {name: i for i, name in enumerate(self.names)}
         self._ticks = 0
+        # The compiled step without numba's per-call dispatch (drivers.compiled), while
+        # step is given the arrays it was pinned for.
+        self._pin = Pinned(bank_step)
+        self._inputs = (None, None, None)
+        self._bank_step = bank_step
         if self.identifier is not None:
             idn = self.identifier
             out = self.values[size - idn.theta.size:].reshape(idn.theta.shape)
@@ -287,8 +293,13 @@ class EstimatorBank:
         """One tick: q [arm, joint] rad, accel [arm, (x, y)] m/s^2 (bias-calibrated, sensor
         frame), tau_applied [arm, joint] N m over the period that just ended (float64,
         C-contiguous; not checked here, the loop passes its own arrays)."""
-        bank_step(self._state, self._offsets, self.values, q, accel, tau_applied, self.period_s,
-                  self.feed)
+        seen_q, seen_accel, seen_tau = self._inputs
+        if q is not seen_q or accel is not seen_accel or tau_applied is not seen_tau:
+            self._bank_step, self._inputs = self._pin.for_args(
+                (q, accel, tau_applied), self._state, self._offsets, self.values, q, accel,
+                tau_applied, self.period_s, self.feed)
+        self._bank_step(self._state, self._offsets, self.values, q, accel, tau_applied,
+                        self.period_s, self.feed)
         if self.identifier is not None:
             self._identify(q, tau_applied)
         self._ticks += 1

@@ -10,22 +10,28 @@ of the loop's own time.
 import numpy as np
 from numba import njit
 
+from drivers.compiled import Pinned
 from hil.loop.symbols import SymbolTable, arm_axis_names, arm_joint_names
 
 _MEASUREMENT_ARRAYS = ("q", "accel", "drive_alarm", "enabled")
 
 
 @njit(cache=True)
-def _publish_kernel(values, i_q, i_accel, i_alarm, i_enabled, q, accel, drive_alarm, enabled):
-    """Angles and accelerations into their slots, alarms and enabled arms counted."""
+def _publish_kernel(values, index, q, accel, drive_alarm, enabled, seq, lost, stale):
+    """Angles and accelerations into their slots, alarms and enabled arms counted, the frame
+    counts copied; index: the slots of q, accel, alarms, enabled, seq, lost, stale."""
+    i_q, i_accel = index[0], index[1]
     n_alarm = 0
     for a in range(2):
         for j in range(2):
             values[i_q + 2 * a + j] = q[a, j]
             values[i_accel + 2 * a + j] = accel[a, j]
             n_alarm += drive_alarm[a, j]
-    values[i_alarm] = n_alarm
-    values[i_enabled] = enabled[0] + enabled[1]
+    values[index[2]] = n_alarm
+    values[index[3]] = enabled[0] + enabled[1]
+    values[index[4]] = seq
+    values[index[5]] = lost
+    values[index[6]] = stale
 
 
 @njit(cache=True)
@@ -78,17 +84,27 @@ class RigSignals:
         self.q = table.view(self._slots["q"])
         self.accel = table.view(self._slots["accel"])
         self.tau = table.view(self._slots["tau"])
+        self._index = np.array([self._slots["q"].start, self._slots["accel"].start,
+                                self._i_alarm, self._i_enabled, self._i_seq, self._i_lost,
+                                self._i_stale], dtype=np.int64)
+        # The two compiled copies without numba's per-call dispatch (drivers.compiled),
+        # while they are given the arrays they were pinned for.
+        self._publish_pin, self._published = Pinned(_publish_kernel), (None,) * 4
+        self._copy_pin, self._copied = Pinned(_copy_if_finite), None
 
     def publish(self, m):
         """Copy a measurement into the table (every tick)."""
         v = self.values
         if self._complete(m):
-            _publish_kernel(v, self._slots["q"].start, self._slots["accel"].start,
-                            self._i_alarm, self._i_enabled, m.q, m.accel, m.drive_alarm,
-                            m.enabled)
-            v[self._i_seq] = m.seq
-            v[self._i_lost] = m.lost_frames
-            v[self._i_stale] = getattr(m, "stale_frames", 0)
+            q, accel, alarm, enabled = m.q, m.accel, m.drive_alarm, m.enabled
+            s_q, s_accel, s_alarm, s_enabled = self._published
+            if q is not s_q or accel is not s_accel or alarm is not s_alarm \
+                    or enabled is not s_enabled:
+                self._publish, self._published = self._publish_pin.for_args(
+                    (q, accel, alarm, enabled), v, self._index, q, accel, alarm, enabled, 0, 0,
+                    0)
+            self._publish(v, self._index, q, accel, alarm, enabled, m.seq, m.lost_frames,
+                          m.stale_frames)
             return
         q = getattr(m, "q", None)
         if q is not None:
@@ -112,10 +128,11 @@ class RigSignals:
         kind = type(m)
         if kind is not self._kind:
             self._kind = kind
-            self._fast = all(isinstance(getattr(m, n, None), np.ndarray)
-                             for n in _MEASUREMENT_ARRAYS) and hasattr(m, "seq") \
-                and hasattr(m, "lost_frames") and m.q.shape == m.accel.shape == \
-                m.drive_alarm.shape == (2, 2) and m.enabled.shape == (2,)
+            self._fast = (all(isinstance(getattr(m, n, None), np.ndarray)
+                              for n in _MEASUREMENT_ARRAYS)
+                          and all(hasattr(m, n) for n in ("seq", "lost_frames", "stale_frames"))
+                          and m.q.shape == m.accel.shape == m.drive_alarm.shape == (2, 2)
+                          and m.enabled.shape == (2,))
         return self._fast
 
     def publish_tau(self, tau):
@@ -125,9 +142,11 @@ class RigSignals:
         """Copy a finite (2, 2) float64 torque in and say True; False, nothing copied, for
         anything else (torque_reason then says why, or that it is fine after all). One
         compiled call instead of torque_reason's check and publish_tau's copy."""
-        if type(tau) is not np.ndarray or tau.shape != (2, 2) or tau.dtype != np.float64:
-            return False
-        return _copy_if_finite(self.tau, tau)
+        if tau is not self._copied:
+            if type(tau) is not np.ndarray or tau.shape != (2, 2) or tau.dtype != np.float64:
+                return False
+            self._copy, (self._copied,) = self._copy_pin.for_args((tau,), self.tau, tau)
+        return self._copy(self.tau, tau)
 
 
 def torque_reason(tau) -> str | None:

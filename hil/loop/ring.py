@@ -27,7 +27,9 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
+from drivers.compiled import Pinned
 from hil.loop import shm
 from hil.loop.symbols import SymbolTable
 
@@ -42,6 +44,19 @@ FLAG_LATE = 1
 FLAG_OVERRUN = 2
 FLAG_HELD = 4
 FLAG_SKIPPED = 8
+
+
+@njit(cache=True)
+def _fill_record(data, i, tick, t, compute_us, lateness_us, flags, values):
+    """Row i's fixed columns and symbol values (not its seq: TraceRing.publish stamps it)."""
+    row = data[i]
+    row[1] = tick
+    row[2] = t
+    row[3] = compute_us
+    row[4] = lateness_us
+    row[5] = flags
+    for k in range(values.shape[0]):
+        row[N_FIXED + 1 + k] = values[k]
 
 
 def _layout_offset(layout_len: int) -> int:
@@ -63,6 +78,9 @@ class TraceRing:
         self.name = seg.name.lstrip("/") if seg is not None else None
         self._owner = owner
         self._next = int(header[H_HEAD])
+        # The record's body is copied by one compiled call (drivers.compiled: without
+        # numba's per-call dispatch, while publish is given the values it was pinned for).
+        self._fill_pin, self._values = Pinned(_fill_record), None
 
     @classmethod
     def create(cls, name: str, table: SymbolTable, capacity: int, period_s: float,
@@ -99,15 +117,18 @@ class TraceRing:
                 values: np.ndarray):
         """Append one record (the loop's only per-tick call here; no allocation kept)."""
         s = self._next
-        row = self.data[s % self.capacity]
-        row[0] = -1.0
-        row[1] = tick
-        row[2] = t
-        row[3] = compute_us
-        row[4] = lateness_us
-        row[5] = flags
-        row[6:] = values
-        row[0] = s
+        data = self.data
+        i = s % self.capacity
+        # The stamps are numpy stores around the compiled copy of the record's body: compiled
+        # code may reorder or drop stores to one row (the -1 stamp is overwritten before
+        # the function returns), a call's boundary is kept in order (TSO, module docstring).
+        data[i, 0] = -1.0
+        if values is not self._values:
+            # pinned for int tick and flags, float times (an int time is converted)
+            self._fill, (self._values,) = self._fill_pin.for_args((values,), data, 0, 0, 0.0,
+                                                                  0.0, 0.0, 0, values)
+        self._fill(data, i, tick, t, compute_us, lateness_us, flags, values)
+        data[i, 0] = s
         self._header[H_HEAD] = s + 1
         self._next = s + 1
 
