@@ -20,6 +20,8 @@ A caller that passes new arrays on every call would pay for typing them each tim
 objects come a second time in a row, and gives the dispatcher until then.
 """
 
+from operator import is_
+
 import numba
 import numpy as np
 
@@ -49,8 +51,8 @@ class Pinned:
         kinds of args and `watched`, the outside arrays among them, once the same watched
         objects have come twice in a row; before that the dispatcher and Nones."""
         candidate, self._candidate = self._candidate, watched
-        if candidate is None or len(candidate) != len(watched) or any(
-                a is not b for a, b in zip(candidate, watched, strict=True)):
+        if candidate is None or len(candidate) != len(watched) or not all(
+                map(is_, candidate, watched)):
             return self.kernel, (None,) * len(watched)
         key = tuple(_kind(a) for a in args)
         entry = self._entries.get(key)

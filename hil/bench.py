@@ -57,6 +57,7 @@ PERIOD_S = 1e-3
 PRIORITY = 50  # SCHED_FIFO priority of the loop and of cyclictest alike
 MISSED_LIMIT = 1e-3  # a rate is sustained with fewer missed ticks than this share
 RATES_HZ = (1000, 2000, 4000, 8000, 16000)
+REFERENCE_CALLS = 20_000  # plant steps timed after each lockstep window (the reference)
 # Impedance of the full stack (wn = 8 rad/s, critically damped) and of the inter-arm
 # coupling; the targets circle 2 cm around where the arms start, at 0.5 Hz.
 M_KG, K_N_PER_M, B_N_S_PER_M = 20.0, 1280.0, 320.0
@@ -178,28 +179,36 @@ def smooth_inputs(n, period_s):
     return q, accel, tau
 
 
+def _no_feed(k):
+    pass
+
+
 def time_calls(fn, n) -> np.ndarray:
     """Per-call times (us) of fn(k) for k in range(n), after a warm-up, collector off."""
     return time_interleaved({"": fn}, n)[""]
 
 
 def time_interleaved(fns: dict, n: int, block: int = 500) -> dict:
-    """Per-call times (us) of each fn(k), k in range(n), after a warm-up, collector off.
+    """Per-call times (us) of each fn(k), k in range(n), after a warm-up, collector off; a
+    value may be a pair (feed, fn): feed(k) runs before fn(k), untimed.
 
     The functions take turns in blocks of `block` calls: the machine's load and clock changes
     hit them alike, and within a block each runs with its own data in the caches, as a loop
     running that one configuration would."""
+    pairs = {name: f if isinstance(f, tuple) else (_no_feed, f) for name, f in fns.items()}
     for k in range(min(n, 1000)):
-        for fn in fns.values():
+        for feed, fn in pairs.values():
+            feed(k)
             fn(k)
     out = {name: np.empty(n) for name in fns}
     clock = time.perf_counter_ns
     gc.disable()
     try:
         for start in range(0, n, block):
-            for name, fn in fns.items():
+            for name, (feed, fn) in pairs.items():
                 times = out[name]
                 for k in range(start, min(n, start + block)):
+                    feed(k)
                     t0 = clock()
                     fn(k)
                     times[k] = clock() - t0
@@ -242,21 +251,33 @@ def measure_compute(n: int) -> dict:
     pd = JointPD.design(np.array([[0.85, 0.088]] * 2), 0.9, 0.25)
     two = TwoPartImpedance(kin, models, M_KG, K_N_PER_M, B_N_S_PER_M)
     three = ThreePartImpedance(kin, models, M_KG, K_N_PER_M, B_N_S_PER_M)
-    stack = FullStack()
+    stack, fresh = FullStack(), FullStack()
     sq, sa, st = smooth_inputs(n, PERIOD_S)
     part = FullStack()
     part.compute(0, sq[0], sa[0])
+    # Each tick's inputs are copied (untimed) into the same arrays, as the loop's are: RigIO
+    # converts every frame into its measurement's arrays in place, so the blocks' compiled
+    # calls stay pinned (drivers.compiled). "full_stack.new_arrays" is given new arrays
+    # every call (views of the recording), as a caller replaying data might.
+    q_in, qd_in, qdd_in, a_in, tau_in = (np.zeros((2, 2)) for _ in range(5))
+
+    def feed(k):
+        q_in[...], qd_in[...], qdd_in[...] = q[k], qd[k], qdd[k]
+
+    def feed_smooth(k):
+        q_in[...], a_in[...], tau_in[...] = sq[k], sa[k], st[k]
+
     configs = {
-        "pd": lambda k: pd.torque(q[k], qd[k], q[0]),
-        "two_part": lambda k: two.update(q[k], qd[k], x_d),
-        "three_part": lambda k: three.update(q[k], qd[k], x_d),
-        "full_stack": lambda k: stack.compute(k, sq[k], sa[k]),
-        "full_stack.estimators": lambda k: part.bank.step(sq[k], sa[k], st[k]),
-        "full_stack.targets_coupling": lambda k: tick_inputs(part.kin, sq[k], qd[k],
-                                                             part.centre, 0.1 * k, 0.24,
-                                                             part.x_d, part.f_v),
-        "full_stack.observer_predictor": lambda k: part.observer.update(sq[k], qdd[k],
-                                                                        three.qdd_c),
+        "pd": (feed, lambda k: pd.torque(q_in, qd_in, q[0])),
+        "two_part": (feed, lambda k: two.update(q_in, qd_in, x_d)),
+        "three_part": (feed, lambda k: three.update(q_in, qd_in, x_d)),
+        "full_stack": (feed_smooth, lambda k: stack.compute(k, q_in, a_in)),
+        "full_stack.new_arrays": lambda k: fresh.compute(k, sq[k], sa[k]),
+        "full_stack.estimators": (feed_smooth, lambda k: part.bank.step(q_in, a_in, tau_in)),
+        "full_stack.targets_coupling": (feed_smooth, lambda k: tick_inputs(
+            part.kin, q_in, part.velocity.qd, part.centre, 0.1 * k, 0.24, part.x_d, part.f_v)),
+        "full_stack.observer_predictor": (
+            feed_smooth, lambda k: part.observer.update(q_in, part.bank.qdd, three.qdd_c)),
         "timer_floor": lambda k: None,
     }
     out = {name: summary(t) for name, t in time_interleaved(configs, n).items()}
@@ -481,19 +502,40 @@ def _looped_ticks(rig, ticks: int, ring_capacity: int):
     return np.diff(looped.clock[:looped.steps]) * 1e-3, result
 
 
-def lockstep(ticks: int) -> dict:
+def lockstep(ticks: int, windows: int = 5) -> dict:
     """Simulation speed of the full stack in lockstep (plant at its default rate) through the
-    loop, unpaced as `run_setup` runs it, and bare (read, compute, write); where a tick's time
-    goes (us). The speeds are from the mean tick, as a run's length is; the medians beside
-    them show how much of that the machine's load took."""
+    loop, unpaced as `run_setup` runs it, in `windows` runs of `ticks` ticks each, and bare
+    (read, compute, write); where a tick's time goes (us).
+
+    A window's speed is from its mean tick, as a run's length is. The runs alternate with a
+    reference, the stand-in's compiled plant step alone (`DualArmPlant.advance`, the same
+    work on every call; its mean), so that the VM's slower spells show in both:
+    `sim_speed_x` is the median window, `sim_speed_worst_x` the slowest, `sim_speed_pooled_x`
+    all windows' ticks together (one long run), and each window says how much slower the
+    reference ran then than in its best window (`reference_slowdown`)."""
     from hil.standin import open_lockstep
 
     rig = RigDescription()
-    # The loop's own ring (LoopConfig.ring_capacity, 8192 records, reused: a recorder drains
-    # it), then a ring the size of the run, as `hil run` takes in lockstep so that its
-    # recorder may lag (more memory written per tick; on this VM the two differ by less than
-    # the run-to-run noise).
-    loop_ticks, result = _looped_ticks(rig, ticks, LoopConfig.ring_capacity)
+    _, reference_standin = open_lockstep(rig, period_s=PERIOD_S)
+    plant = reference_standin.plant
+    rows, pooled = [], []
+    for _ in range(windows):
+        # The loop's own ring (LoopConfig.ring_capacity, 8192 records, reused: a recorder
+        # drains it).
+        loop_ticks, result = _looped_ticks(rig, ticks, LoopConfig.ring_capacity)
+        reference = time_calls(lambda k: plant.advance(plant.tau, PERIOD_S), REFERENCE_CALLS)
+        pooled.append(loop_ticks)
+        rows.append({"speed_x": float(PERIOD_S * 1e6 / loop_ticks.mean()),
+                     "tick_median_us": round(float(np.median(loop_ticks)), 2),
+                     "tick_mean_us": round(float(loop_ticks.mean()), 2),
+                     "reference_us": round(float(reference.mean()), 3),
+                     "state": result.state})
+    best_reference = min(row["reference_us"] for row in rows)
+    for row in rows:
+        row["reference_slowdown"] = round(row["reference_us"] / best_reference, 2)
+    loop_ticks = np.concatenate(pooled)
+    # A ring the size of the run, as `hil run` takes in lockstep so that its recorder may lag
+    # (more memory written per tick).
     full_ring_ticks, _ = _looped_ticks(rig, ticks, ticks + 64)
     io, standin = open_lockstep(rig, period_s=PERIOD_S)
     io.configure()
@@ -519,23 +561,26 @@ def lockstep(ticks: int) -> dict:
         gc.enable()
     bare_ticks = np.diff(stamps) * 1e-3
     n = min(ticks, 5000)
-    plant = time_calls(lambda k: standin.plant.advance(standin.plant.tau, PERIOD_S), n)
     board = time_calls(lambda k: standin.exchange(standin.dac), n)
     io.close()
-    b = {"plant_advance": np.median(plant), "standin_exchange": np.median(board),
+    b = {"plant_advance": best_reference, "standin_exchange": np.median(board),
          "rig_io_write": np.median(t_write) * 1e-3, "full_stack": np.median(t_ctrl) * 1e-3,
          "bare_tick": np.median(bare_ticks), "loop_tick": np.median(loop_ticks),
          "bare_tick_mean": bare_ticks.mean(), "loop_tick_mean": loop_ticks.mean(),
          "loop_tick_full_ring": np.median(full_ring_ticks),
          "loop_tick_full_ring_mean": full_ring_ticks.mean()}
     b["loop_overhead"] = b["loop_tick"] - b["bare_tick"]
-    return {"sim_speed_x": float(PERIOD_S * 1e6 / b["loop_tick_mean"]),
+    speeds = [row["speed_x"] for row in rows]
+    return {"sim_speed_x": float(np.median(speeds)),
+            "sim_speed_worst_x": float(min(speeds)),
+            "sim_speed_pooled_x": float(PERIOD_S * 1e6 / b["loop_tick_mean"]),
             # From the median tick: the speed without the ticks the VM's noise stretched.
             "sim_speed_median_x": float(PERIOD_S * 1e6 / b["loop_tick"]),
             "sim_speed_bare_x": float(PERIOD_S * 1e6 / b["bare_tick_mean"]),
             "sim_speed_full_ring_x": float(PERIOD_S * 1e6 / b["loop_tick_full_ring_mean"]),
-            "sim_ticks": ticks,
-            "sim_loop_state": result.state,
+            "sim_ticks": ticks, "sim_windows": rows,
+            "sim_loop_state": "done" if all(r["state"] == "done" for r in rows) else
+            next(r["state"] for r in rows if r["state"] != "done"),
             "sim_breakdown_us": {k: round(float(v), 2) for k, v in b.items()}}
 
 
@@ -609,11 +654,17 @@ def table(r: dict) -> str:
                      + ("" if row["state"] == "done" else f"; {row['state']}: "
                         f"{row.get('fault', '')}"))
     b = r["sim_breakdown_us"]
-    lines += ["", f"lockstep, full stack, plant at 10 kHz: {r['sim_speed_x']:.1f} x real time "
-              f"through the loop ({r['sim_speed_median_x']:.1f} x from the median tick, "
-              f"{r['sim_speed_full_ring_x']:.1f} x with a ring the size of the run), "
-              f"{r['sim_speed_bare_x']:.1f} x bare ({r['sim_ticks']} ticks)",
-              "  per tick (us; medians unless _mean): "
+    lines += ["", f"lockstep, full stack, plant at 10 kHz, through the loop: "
+              f"{r['sim_speed_x']:.1f} x real time (median of {len(r['sim_windows'])} windows of "
+              f"{r['sim_ticks']} ticks; slowest {r['sim_speed_worst_x']:.1f} x, all together "
+              f"{r['sim_speed_pooled_x']:.1f} x, from the median tick "
+              f"{r['sim_speed_median_x']:.1f} x); with a ring the size of the run "
+              f"{r['sim_speed_full_ring_x']:.1f} x; bare {r['sim_speed_bare_x']:.1f} x"]
+    for row in r["sim_windows"]:
+        lines.append(f"  window: {row['speed_x']:5.1f} x (tick median {row['tick_median_us']} "
+                     f"us, mean {row['tick_mean_us']} us); reference "
+                     f"{row['reference_us']} us, {row['reference_slowdown']:.2f} x its best")
+    lines += ["  per tick (us; medians unless _mean): "
               + ", ".join(f"{k} {v:.1f}" for k, v in b.items()),
               "", "targets:"]
     for name, t in r["targets"].items():
@@ -644,7 +695,7 @@ def run(quick: bool = False) -> dict:
     log("compute per tick")
     r.update(measure_compute(2000 if quick else 50_000))
     log("lockstep speed")
-    r.update(lockstep(2000 if quick else 30_000))
+    r.update(lockstep(2000, 2) if quick else lockstep(20_000, 5))
     if not r["cyclictest"]:
         log("cyclictest not found: apt-get install rt-tests (tests/run.sh installs it); "
             "the loop's lateness is reported without its floor")

@@ -59,6 +59,10 @@ def test_quick_json_report_has_every_figure_with_a_sane_structure(report):
     assert 0.0 <= r["stale_share"] <= 1.0
     assert r["sim_speed_x"] > 0 and r["sim_speed_bare_x"] > 0
     assert r["sim_speed_median_x"] > 0 and r["sim_speed_full_ring_x"] > 0
+    speeds = [w["speed_x"] for w in r["sim_windows"]]
+    assert len(speeds) >= 2 and all(w["state"] == "done" for w in r["sim_windows"])
+    assert r["sim_speed_worst_x"] == min(speeds) <= r["sim_speed_x"] <= max(speeds)
+    assert min(w["reference_slowdown"] for w in r["sim_windows"]) == 1.0
     assert all(v > 0 for k, v in r["sim_breakdown_us"].items() if k != "loop_overhead")
     assert r["two_part_over_three_part"] > 0 and r["two_part_over_three_part_kernels"] > 0
     if cyclictest.available():
