@@ -148,3 +148,28 @@ def test_from_dict_refuses_unknown_keys_sensors_and_missing_joints():
     bad["joints"][0]["counts_per_rev"] = "many"
     with pytest.raises(RigDescriptionError, match=r"joints\[0\]\.counts_per_rev: must be"):
         RigDescription.from_dict(bad)
+
+
+def test_lockstep_frames_are_updated_in_place_but_samples_are_copies():
+    """LockstepBoard hands RigIO the stand-in's own frame arrays (StandIn.exchange_frame);
+    RigIO counts sequence gaps from the seq it kept, and `StandIn.last` stays a snapshot."""
+    rig = RigDescription()
+    io, standin = open_lockstep(rig, standin_config(rig, noise=False))
+    io.configure()
+    io.start()
+    io.enable()
+    before = standin.last
+    seqs, frames = [], set()
+    for _ in range(5):
+        io.write(np.array([[20.0, 3.0], [-20.0, -3.0]]))
+        seqs.append(io.read().seq)
+        frames.add(id(io.frame))
+    assert seqs == [(before.seq + k) & 0xFFFF for k in range(1, 6)]
+    assert io.read().lost_frames == 0 and len(frames) == 1
+    after = standin.last
+    assert after.seq == seqs[-1]
+    np.testing.assert_array_equal(after.counters, io.frame.counters)
+    assert not np.array_equal(before.counters, after.counters)  # the arm moved ...
+    io.write(np.zeros((2, 2)))
+    assert after.seq == seqs[-1]  # ... and a sample already taken does not change
+    assert not np.shares_memory(after.counters, io.frame.counters)
