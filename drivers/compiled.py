@@ -36,6 +36,12 @@ def _kind(value):
     return type(value)
 
 
+# kernel -> {kinds of the arguments: entry point}, shared by every Pinned of the kernel: a
+# block's throw-away copy pinned in a warm-up leaves the entry for the block itself, whose
+# first pin in a tick is then a look-up, not numba.typeof (5-10 us an array).
+_ENTRIES: dict = {}
+
+
 class Pinned:
     """One compiled kernel's entry points, by the kinds of its arguments."""
 
@@ -43,7 +49,7 @@ class Pinned:
 
     def __init__(self, kernel):
         self.kernel = kernel
-        self._entries = {}
+        self._entries = _ENTRIES.setdefault(kernel, {})
         self._candidate = None
 
     def for_args(self, watched: tuple, *args):

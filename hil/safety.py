@@ -107,6 +107,19 @@ class SafetyMonitor:
                  or self._check_timing(t, missed))
         return fault
 
+    def warmup(self, m, qd: np.ndarray, ee: np.ndarray):
+        """Each compiled check called once on these arrays (as `check` would call them, but
+        none skipped by an earlier fault; nothing kept): their first calls in a tick would
+        load them from numba's cache, some milliseconds each."""
+        sk.clamp_command(np.zeros((2, 2)), self._tau_max)
+        if self.rig is not None:
+            self.rig.warmup(m)
+        sk.motion_fault(m.q, qd, ee, self._qd_max, self._q_min, self._q_max, self._workspace)
+        arm_clearance(self._g, self._bases, m.q, self._seg)
+        if len(self._obstacles):
+            obstacle_clearance(self._g, self._bases, m.q, self._obstacles, self._seg,
+                               self._clear.copy())
+
     def _check_inputs(self, m):
         return None if self.rig is None else self.rig.check(m)
 
@@ -219,6 +232,26 @@ class RigChecks:
         if invalid:
             return "sensor_invalid", "joint angle is not finite"
         return None
+
+    def warmup(self, m):
+        """The compiled checks called (and pinned) on measurement m and the I/O's frame, as
+        `check` calls them but none skipped by an earlier fault; no state changed."""
+        if not self._all_arrays(m):
+            return
+        adc = None
+        if len(self._adc):  # before the first exchange there is no frame: 16-bit codes
+            frame = getattr(self._io, "frame", None)
+            adc = frame.adc if frame is not None else np.zeros(int(self._adc.max()) + 1,
+                                                               dtype=np.int16)
+        for _ in range(2):  # the second call pins (drivers.compiled)
+            enabled, alarm, q = m.enabled, m.drive_alarm, m.q
+            self._measurement_fault, self._measured = self._fault_pin.for_args(
+                (enabled, alarm, q), enabled, alarm, q)
+            self._measurement_fault(enabled, alarm, q)
+            if adc is not None:
+                self._adc_at_rail, (self._railed,) = self._rail_pin.for_args(
+                    (adc,), adc, self._adc, *ADC_RAILS)
+                self._adc_at_rail(adc, self._adc, *ADC_RAILS)
 
     def _all_arrays(self, m) -> bool:
         """Whether m's enabled, drive_alarm and q are arrays of (2,), (2, 2), (2, 2); decided

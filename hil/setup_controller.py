@@ -439,10 +439,14 @@ class SetupController:
         stack = ControlStack(self.setup, self.kinematics, self.targets, self.start_pose,
                              est.lag, self.stack.M)
         safety = self._safety()
+        tau_last = np.zeros((2, 2))  # the same arrays every call, as a tick's: they pin
         for _ in range(3):
-            est.update(m.q, m.accel, np.zeros((2, 2)))
+            est.update(m.q, m.accel, tau_last)
             tau = stack.update(m.q, est.qd, est.qdd, 0, self._target_rows[0])
             safety.check(0.0, m, est.qd, stack.x, tau)
+        # the throw-away stack's gains are not loaded (its torque is NaN, which check
+        # refuses before the motion checks): those are warmed up on their own
+        safety.warmup(m, est.qd, stack.x)
         if self.truth is not None:
             self.truth(np.zeros((2, 2)))
 

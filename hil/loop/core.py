@@ -335,11 +335,12 @@ class Loop:
         refused = self.ring.prefault()
         if refused:
             self.realtime_report.refused.append(f"trace ring: {refused}")
+        self.checks.warmup(m)
+        self.ring.warmup(self.table.values)
         for _ in range(3):
             self.signals.publish(m)
-            RigChecks(self.checks.limits).check(m)
             torque_reason(self._zero)
-            self.signals.publish_tau(self._zero)
+            self.signals.publish_checked_tau(self._zero)
         self.signals.publish_tau(self._zero)
         freeze_heap()
 
