@@ -257,10 +257,11 @@ class RigIO:
             tau = np.asarray(tau, dtype=np.float64)
             if tau.shape != (2, 2):
                 raise ValueError(f"tau must be [arm, joint] of shape (2, 2), got {tau.shape}")
-            # watched only when it is the caller's own array (not a converted copy)
-            self._command, (self._commanded,) = self._command_pin.for_args(
-                (tau if given is tau else None,), tau, self._joint_table, self._codes,
-                self._drive_tau)
+            if given is tau:  # the caller's own array: pinned once it comes twice
+                self._command, (self._commanded,) = self._command_pin.for_args(
+                    (tau,), tau, self._joint_table, self._codes, self._drive_tau)
+            else:  # a converted copy, new every call: the dispatcher
+                self._command, self._commanded = command_kernel, None
         clamped = self._command(tau, self._joint_table, self._codes, self._drive_tau)
         if clamped < 0:
             raise ValueError(f"torque command is not a number: {tau.tolist()}")

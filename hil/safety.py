@@ -91,6 +91,22 @@ class SafetyMonitor:
         self.clamped = 0  # ticks where the command was clamped
         self.arm_clearance_m = math.inf
         self.obstacle_clearance_m = self._clear
+        # The command and motion checks without numba's per-call dispatch
+        # (drivers.compiled), while check is given the arrays they were pinned for.
+        self._clamp_pin, self._clamp = Pinned(sk.clamp_command), sk.clamp_command
+        self._motion_pin, self._motion_fault = Pinned(sk.motion_fault), sk.motion_fault
+        self._arms_pin, self._arm_clearance = Pinned(arm_clearance), arm_clearance
+        self._inputs = (None,) * 4
+
+    def _pin_calls(self, tau, q, qd, ee):
+        """The compiled checks for these arrays: pinned once the same ones come twice."""
+        self._clamp, (w_tau,) = self._clamp_pin.for_args((tau,), tau, self._tau_max)
+        self._motion_fault, (w_q, _, _) = self._motion_pin.for_args(
+            (q, qd, ee), q, qd, ee, self._qd_max, self._q_min, self._q_max, self._workspace)
+        self._arm_clearance, (w_arms,) = self._arms_pin.for_args(
+            (q,), self._g, self._bases, q, self._seg)
+        pinned = w_tau is not None and w_q is not None and w_arms is not None
+        self._inputs = (tau, q, qd, ee) if pinned else (None,) * 4
 
     def check(self, t: float, m, qd: np.ndarray, ee: np.ndarray, tau: np.ndarray,
               missed: bool = False) -> tuple[str, str] | None:
@@ -99,11 +115,15 @@ class SafetyMonitor:
         m: drivers Measurement; qd: joint velocities (rad/s); ee: end-effector positions
         (2 x 2, m, common frame); t: time (s); missed: this tick missed its deadline.
         """
-        clamped = sk.clamp_command(tau, self._tau_max)
+        q = m.q
+        s_tau, s_q, s_qd, s_ee = self._inputs
+        if tau is not s_tau or q is not s_q or qd is not s_qd or ee is not s_ee:
+            self._pin_calls(tau, q, qd, ee)
+        clamped = self._clamp(tau, self._tau_max)
         if clamped < 0:
             return "nan_in_command", f"tau = {tau.tolist()}"
         self.clamped += clamped
-        fault = (self._check_inputs(m) or self._check_motion(m.q, qd, ee)
+        fault = (self._check_inputs(m) or self._check_motion(q, qd, ee)
                  or self._check_timing(t, missed))
         return fault
 
@@ -111,11 +131,15 @@ class SafetyMonitor:
         """Each compiled check called once on these arrays (as `check` would call them, but
         none skipped by an earlier fault; nothing kept): their first calls in a tick would
         load them from numba's cache, some milliseconds each."""
-        sk.clamp_command(np.zeros((2, 2)), self._tau_max)
+        tau = np.zeros((2, 2))
+        for _ in range(2):  # the second call pins (drivers.compiled)
+            self._pin_calls(tau, m.q, qd, ee)
+            self._clamp(tau, self._tau_max)
+            self._motion_fault(m.q, qd, ee, self._qd_max, self._q_min, self._q_max,
+                               self._workspace)
+            self._arm_clearance(self._g, self._bases, m.q, self._seg)
         if self.rig is not None:
             self.rig.warmup(m)
-        sk.motion_fault(m.q, qd, ee, self._qd_max, self._q_min, self._q_max, self._workspace)
-        arm_clearance(self._g, self._bases, m.q, self._seg)
         if len(self._obstacles):
             obstacle_clearance(self._g, self._bases, m.q, self._obstacles, self._seg,
                                self._clear.copy())
@@ -124,8 +148,8 @@ class SafetyMonitor:
         return None if self.rig is None else self.rig.check(m)
 
     def _check_motion(self, q, qd, ee):
-        code, a, j = sk.motion_fault(q, qd, ee, self._qd_max, self._q_min, self._q_max,
-                                     self._workspace)
+        code, a, j = self._motion_fault(q, qd, ee, self._qd_max, self._q_min, self._q_max,
+                                        self._workspace)
         if code == sk.JOINT_VELOCITY:
             return "joint_velocity", (f"{ARM_NAMES[a]} joint {j + 1}: "
                                       f"{qd[a, j]:.2f} rad/s beyond {self._qd_max[a, j]:.2f}")
@@ -135,7 +159,7 @@ class SafetyMonitor:
         if code == sk.WORKSPACE:
             return "workspace", (f"{ARM_NAMES[a]} end-effector at "
                                  f"({ee[a, 0]:.3f}, {ee[a, 1]:.3f}) m")
-        self.arm_clearance_m = arm_clearance(self._g, self._bases, q, self._seg)
+        self.arm_clearance_m = self._arm_clearance(self._g, self._bases, q, self._seg)
         if self.arm_clearance_m < self.limits.min_arm_clearance_m:
             return "arm_collision", f"links {self.arm_clearance_m * 1000:.1f} mm apart"
         if len(self._obstacles):

@@ -193,13 +193,6 @@ class RingReader:
         self.next_seq = max(0, head - (self.capacity - 1)) if start == "oldest" else head
         self.lost = 0  # samples lost so far by falling behind
 
-    def warmup(self, values: np.ndarray):
-        """Pin the record's compiled copy for these values (the loop's symbol table) without
-        writing a record: its first call in a tick would load it from numba's cache."""
-        for _ in range(2):  # the second sighting pins (drivers.compiled)
-            self._fill, (self._values,) = self._fill_pin.for_args(
-                (values,), self.data, 0, 0, 0.0, 0.0, 0.0, 0, values)
-
     @property
     def head(self) -> int:
         return int(self._header[H_HEAD])
