@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.bench import PERIOD_S, FullStack, RigDescription  # noqa: E402
+from hil.bench import PERIOD_S, FullStack, RigDescription, _looped_ticks  # noqa: E402
 from hil.loop.core import Loop, LoopConfig, LoopParts  # noqa: E402
 from hil.safety import parent_lost  # noqa: E402
 from hil.standin import open_lockstep  # noqa: E402
@@ -62,16 +62,7 @@ def parts(calls: int):
 
 def loops(n: int, ticks: int):
     for _ in range(n):
-        io, _ = open_lockstep(RigDescription(), period_s=PERIOD_S)
-        stack = FullStack(clock=np.zeros(ticks, dtype=np.int64))
-        loop = Loop(LoopParts(io, stack, close=io.close),
-                    LoopConfig(period_s=PERIOD_S, paced=False, duration_s=ticks * PERIOD_S,
-                               capture_rows=2))
-        try:
-            loop.run()
-        finally:
-            loop.close(unlink=True)
-        tick = np.diff(stack.clock[:stack.steps]) * 1e-3
+        tick, _ = _looped_ticks(RigDescription(), ticks, LoopConfig.ring_capacity)
         print(f"loop of {ticks} ticks: median {np.median(tick):.2f} us, mean "
               f"{tick.mean():.2f} us")
 

@@ -516,7 +516,7 @@ def lockstep(ticks: int, windows: int = 5) -> dict:
     from hil.standin import open_lockstep
 
     rig = RigDescription()
-    _, reference_standin = open_lockstep(rig, period_s=PERIOD_S)
+    reference_io, reference_standin = open_lockstep(rig, period_s=PERIOD_S)
     plant = reference_standin.plant
     rows, pooled = [], []
     for _ in range(windows):
@@ -530,6 +530,7 @@ def lockstep(ticks: int, windows: int = 5) -> dict:
                      "tick_mean_us": round(float(loop_ticks.mean()), 2),
                      "reference_us": round(float(reference.mean()), 3),
                      "state": result.state})
+    reference_io.close()
     best_reference = min(row["reference_us"] for row in rows)
     for row in rows:
         row["reference_slowdown"] = round(row["reference_us"] / best_reference, 2)
@@ -579,8 +580,7 @@ def lockstep(ticks: int, windows: int = 5) -> dict:
             "sim_speed_bare_x": float(PERIOD_S * 1e6 / b["bare_tick_mean"]),
             "sim_speed_full_ring_x": float(PERIOD_S * 1e6 / b["loop_tick_full_ring_mean"]),
             "sim_ticks": ticks, "sim_windows": rows,
-            "sim_loop_state": "done" if all(r["state"] == "done" for r in rows) else
-            next(r["state"] for r in rows if r["state"] != "done"),
+            "sim_loop_state": next((r["state"] for r in rows if r["state"] != "done"), "done"),
             "sim_breakdown_us": {k: round(float(v), 2) for k, v in b.items()}}
 
 

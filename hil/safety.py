@@ -232,8 +232,7 @@ class RigChecks:
             enabled, alarm, q = m.enabled, m.drive_alarm, m.q
             s_enabled, s_alarm, s_q = self._measured
             if enabled is not s_enabled or alarm is not s_alarm or q is not s_q:
-                self._measurement_fault, self._measured = self._fault_pin.for_args(
-                    (enabled, alarm, q), enabled, alarm, q)
+                self._pin_measurement(enabled, alarm, q)
             code, a, j = self._measurement_fault(enabled, alarm, q)
             if code == sk.ENABLE_OPEN:
                 return "estop", f"{ARM_NAMES[a]} enable input open"
@@ -268,14 +267,19 @@ class RigChecks:
             adc = frame.adc if frame is not None else np.zeros(int(self._adc.max()) + 1,
                                                                dtype=np.int16)
         for _ in range(2):  # the second call pins (drivers.compiled)
-            enabled, alarm, q = m.enabled, m.drive_alarm, m.q
-            self._measurement_fault, self._measured = self._fault_pin.for_args(
-                (enabled, alarm, q), enabled, alarm, q)
-            self._measurement_fault(enabled, alarm, q)
+            self._pin_measurement(m.enabled, m.drive_alarm, m.q)
+            self._measurement_fault(m.enabled, m.drive_alarm, m.q)
             if adc is not None:
-                self._adc_at_rail, (self._railed,) = self._rail_pin.for_args(
-                    (adc,), adc, self._adc, *ADC_RAILS)
+                self._pin_adc(adc)
                 self._adc_at_rail(adc, self._adc, *ADC_RAILS)
+
+    def _pin_measurement(self, enabled, alarm, q):
+        self._measurement_fault, self._measured = self._fault_pin.for_args(
+            (enabled, alarm, q), enabled, alarm, q)
+
+    def _pin_adc(self, adc):
+        self._adc_at_rail, (self._railed,) = self._rail_pin.for_args(
+            (adc,), adc, self._adc, *ADC_RAILS)
 
     def _all_arrays(self, m) -> bool:
         """Whether m's enabled, drive_alarm and q are arrays of (2,), (2, 2), (2, 2); decided
@@ -343,8 +347,7 @@ class RigChecks:
             return None
         adc = frame.adc
         if adc is not self._railed:  # the same array every tick in lockstep
-            self._adc_at_rail, (self._railed,) = self._rail_pin.for_args(
-                (adc,), adc, self._adc, *ADC_RAILS)
+            self._pin_adc(adc)
         ch = self._adc_at_rail(adc, self._adc, *ADC_RAILS)
         if ch >= 0:
             return "sensor_saturated", f"ADC channel {ch} at full scale ({frame.adc[ch]})"

@@ -124,9 +124,7 @@ class TraceRing:
         # the function returns), a call's boundary is kept in order (TSO, module docstring).
         data[i, 0] = -1.0
         if values is not self._values:
-            # pinned for int tick and flags, float times (an int time is converted)
-            self._fill, (self._values,) = self._fill_pin.for_args((values,), data, 0, 0, 0.0,
-                                                                  0.0, 0.0, 0, values)
+            self._pin_fill(values)
         self._fill(data, i, tick, t, compute_us, lateness_us, flags, values)
         data[i, 0] = s
         self._header[H_HEAD] = s + 1
@@ -136,8 +134,12 @@ class TraceRing:
         """Pin the record's compiled copy for these values (the loop's symbol table) without
         writing a record: its first call in a tick would load it from numba's cache."""
         for _ in range(2):  # the second sighting pins (drivers.compiled)
-            self._fill, (self._values,) = self._fill_pin.for_args(
-                (values,), self.data, 0, 0, 0.0, 0.0, 0.0, 0, values)
+            self._pin_fill(values)
+
+    def _pin_fill(self, values: np.ndarray):
+        # pinned for int tick and flags, float times (an int time is converted)
+        self._fill, (self._values,) = self._fill_pin.for_args(
+            (values,), self.data, 0, 0, 0.0, 0.0, 0.0, 0, values)
 
     @property
     def head(self) -> int:
