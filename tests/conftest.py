@@ -35,6 +35,7 @@ TIERS = {
     "test_profiles.py": "unit",
     "test_safety.py": "unit",
     "test_safety_kernels.py": "unit",
+    "test_stream_unit.py": "unit",
     "test_setup.py": "unit",
     "test_standin_drive_kernel.py": "unit",
     "test_standin_dynamics.py": "unit",
@@ -75,6 +76,7 @@ TIERS = {
     "test_run_free.py": "cli",
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
+    "test_service_stream.py": "cli",
 }
 
 

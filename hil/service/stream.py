@@ -22,6 +22,7 @@ and bad parameters after it with an `error` message and close code 4422.
 import asyncio
 import json
 import secrets
+import socket
 import threading
 import time
 from collections import deque
@@ -42,12 +43,13 @@ from hil.loop.trace_file import load_trace, read_header
 from hil.service.frames import encode_frame, encode_message
 
 POLL_S = 0.01  # how often a broadcaster reads the ring (s): the stream's added latency
-QUEUE_S = 1.0  # a client's queue: samples of this many seconds of ticks, oldest dropped
+QUEUE_S = 0.5  # a client's queue: samples of this many seconds of ticks, oldest dropped
+SEND_BUFFER_BYTES = 128 << 10  # a connection's kernel send buffer (listening_socket)
 END_WAIT_S = 60.0  # how long the end record is waited for after the ring's last record (s)
 START_WAIT_S = 60.0  # how long a stream waits for a run that has no ring yet (s)
 CATCH_UP_S = 15.0  # how long a replay waits for the trace file to reach the history (s)
 FILE_CHUNK_ROWS = 4096  # records per read of the trace file during a replay
-FRAME_MAX_ROWS = 2048  # samples per frame at most (one frame per poll when keeping up)
+FRAME_MAX_BYTES = 256 << 10  # a frame's samples at most (clients limit a message's size)
 CLOSE_INVALID = 4422  # the close code for refused parameters (as HTTP 422)
 END_KEYS = ("state", "fault", "fault_detail", "fault_tick", "stopped_by", "ticks")
 FIXED_UNITS = {"t": "s", "compute_us": "us", "lateness_us": "us"}
@@ -384,6 +386,22 @@ def origin_allowed(origin: str | None, allowed_hosts: Iterable[str]) -> bool:
     return host is not None and host.lower() in allowed
 
 
+def listening_socket(host: str, port: int, send_buffer_bytes: int = SEND_BUFFER_BYTES
+                     ) -> socket.socket:
+    """A bound, listening TCP socket whose connections have a fixed kernel send buffer (for
+    uvicorn's `fd` or `Server.serve(sockets=...)`). Left to autotuning the buffer grows to
+    megabytes, seconds of samples a client that stopped reading would get late instead of
+    being told they were lost; fixed, a stream's hidden backlog is this buffer plus the
+    client's receive buffer."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)  # inherited
+    sock.bind((host.strip("[]"), port))
+    sock.listen(128)
+    return sock
+
+
 # -- the route --------------------------------------------------------------------------------
 def _parse(params, columns: list[str] | None) -> tuple[list[str], int, int | None,
                                                       list[FieldError]]:
@@ -442,10 +460,13 @@ class _Client:
                  from_tick: int | None):
         self.ws, self.b, self.sub, self.names, self.from_tick = ws, b, sub, names, from_tick
         self.sent = 0
+        self.frame_rows = max(1, FRAME_MAX_BYTES // (8 * len(names)))
 
     async def send(self, rows: np.ndarray):
-        self.sent += len(rows)
-        await self.ws.send_bytes(encode_frame(rows, self.sub.lost))
+        for i in range(0, len(rows), self.frame_rows):
+            part = rows[i:i + self.frame_rows]
+            self.sent += len(part)
+            await self.ws.send_bytes(encode_frame(part, self.sub.lost))
 
     async def run(self):
         b, sub = self.b, self.sub
@@ -453,7 +474,7 @@ class _Client:
         for rows in backlog:
             await self.send(rows)
         while True:
-            rows = sub.take(FRAME_MAX_ROWS)
+            rows = sub.take(self.frame_rows)
             if rows is not None:
                 await self.send(rows)
                 continue
