@@ -4,9 +4,10 @@ run sessions (paced lockstep of an example setup), served by a real uvicorn proc
     STREAM_APP_DIR=/tmp/x python3 -m uvicorn --factory tests.stream_app:make_app --port N
 
 Routes: `POST /runs` {"setup": path, "duration_s": s} starts a run in a thread (session start,
-then finish) and returns its id; `GET /runs/{id}` its state, tick and files; `POST
-/runs/{id}/stream-ticket` a ticket; the stream router at `/api`. Tickets are required, as on
-a service bound beyond loopback; STREAM_APP_TICKET_TTL_S sets their lifetime (s).
+then finish) and returns its id; `GET /runs/{id}` its state, tick, ring and files; `POST
+/runs/{id}/stop`; `POST /runs/{id}/stream-ticket` a ticket; the stream router at `/api`.
+Tickets are required, as on a service bound beyond loopback; STREAM_APP_TICKET_TTL_S sets
+their lifetime (s).
 """
 
 import itertools
@@ -60,8 +61,14 @@ def make_app() -> FastAPI:
         session = sessions.get(run_id)
         if session is None:
             raise HTTPException(404, f"no run {run_id!r}")
-        return {"state": session.state.label, "tick": session.tick,
+        return {"state": session.state.label, "tick": session.tick, "ring": session.ring_name,
                 "trace": str(session.out.trace), "record": records.get(run_id)}
+
+    @app.post("/runs/{run_id}/stop")
+    def stop(run_id: str):
+        if run_id not in sessions:
+            raise HTTPException(404, f"no run {run_id!r}")
+        return {"reply": sessions[run_id].stop(by="user")}
 
     @app.post("/runs/{run_id}/stream-ticket")
     def ticket(run_id: str):

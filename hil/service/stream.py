@@ -49,7 +49,8 @@ END_WAIT_S = 60.0  # how long the end record is waited for after the ring's last
 START_WAIT_S = 60.0  # how long a stream waits for a run that has no ring yet (s)
 CATCH_UP_S = 15.0  # how long a replay waits for the trace file to reach the history (s)
 FILE_CHUNK_ROWS = 4096  # records per read of the trace file during a replay
-FRAME_MAX_BYTES = 256 << 10  # a frame's samples at most (clients limit a message's size)
+HISTORY_BYTES = 16 << 20  # a broadcaster's recent records at most (bytes), at most a ring
+FRAME_MAX_BYTES = 64 << 10  # a frame's samples at most (what a client may queue unread)
 CLOSE_INVALID = 4422  # the close code for refused parameters (as HTTP 422)
 END_KEYS = ("state", "fault", "fault_detail", "fault_tick", "stopped_by", "ticks")
 FIXED_UNITS = {"t": "s", "compute_us": "us", "lateness_us": "us"}
@@ -214,7 +215,7 @@ class Broadcaster:
                 if self._reader is not None:
                     r = self._reader
                     self._layout(r.columns, r.symbols, r.meta, r.period_s)
-                    self.history_limit = r.capacity
+                    self.history_limit = min(r.capacity, HISTORY_BYTES // (8 * r.width))
                     self._read()
                     self.ready.set()
                     return
