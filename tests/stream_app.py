@@ -21,7 +21,8 @@ from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
 from hil.experiment.session import RunSession
 from hil.experiment.setup import load_setup
-from hil.service.stream import StreamSource, TicketStore, stream_router
+from hil.service.frames import TicketStore
+from hil.service.stream import StreamSource, stream_router
 
 ALLOWED_HOSTS = ("localhost", "127.0.0.1", "[::1]")
 

@@ -19,8 +19,7 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
 from hil.loop.trace_file import load_trace
-from hil.service.frames import SampleFrame, decode
-from hil.service.stream import listening_socket
+from hil.service.frames import SampleFrame, decode, listening_socket
 
 ROOT = Path(__file__).resolve().parent.parent
 SETUP = ROOT / "examples" / "joint-pd.toml"

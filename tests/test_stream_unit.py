@@ -18,7 +18,8 @@ from hil.loop import trace_file
 from hil.loop.ring import RingReader, TraceRing
 from hil.loop.symbols import SymbolTable
 from hil.service import frames, stream
-from hil.service.stream import StreamSource, Subscriber, TicketStore, origin_allowed
+from hil.service.frames import TicketStore, origin_allowed
+from hil.service.stream import StreamSource, Subscriber
 
 
 class Rig:

@@ -13,7 +13,8 @@ loses its oldest queued samples, counted and reported in every frame's header an
 message, and neither the loop (the ring never waits for a reader) nor the other clients wait
 for it. The stream ends with the run's end record (`end_record`), then closes.
 
-`stream_router(resolve, allowed_hosts=..., tickets=...)` is the FastAPI side: the route
+`stream_router(resolve, allowed_hosts=..., tickets=...)` is the FastAPI side (tickets, the
+Origin rule and the query's parsing are in hil.service.frames): the route
 `WebSocket /api/runs/{run_id}/stream`, which refuses a foreign `Origin` and a missing or bad
 ticket before the handshake completes (HTTP 403 / 401, a JSON body), an unknown run with 404,
 and bad parameters after it with an `error` message and close code 4422.
@@ -21,30 +22,31 @@ and bad parameters after it with an `error` message and close code 4422.
 
 import asyncio
 import json
-import secrets
-import socket
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import urlsplit
 
 import numpy as np
 from fastapi import APIRouter, WebSocket
 from fastapi.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect
 
-from hil.errors import FieldError, NotFound, TraceFormatError
+from hil.errors import NotFound, TraceFormatError
 from hil.experiment.rundir import RunDirectory
-from hil.loop.ring import FIXED_COLUMNS, RingReader
+from hil.loop.ring import RingReader
 from hil.loop.trace_file import load_trace, read_header
-from hil.service.frames import encode_frame, encode_message
+from hil.service.frames import (
+    TicketStore,
+    encode_frame,
+    encode_message,
+    origin_allowed,
+    parse_query,
+)
 
 POLL_S = 0.01  # how often a broadcaster reads the ring (s): the stream's added latency
 QUEUE_S = 0.5  # a client's queue: samples of this many seconds of ticks, oldest dropped
-SEND_BUFFER_BYTES = 128 << 10  # a connection's kernel send buffer (listening_socket)
 END_WAIT_S = 60.0  # how long the end record is waited for after the ring's last record (s)
 START_WAIT_S = 60.0  # how long a stream waits for a run that has no ring yet (s)
 CATCH_UP_S = 15.0  # how long a replay waits for the trace file to reach the history (s)
@@ -342,104 +344,7 @@ class Streams:
         await b.stop()
 
 
-# -- tickets and origins ----------------------------------------------------------------------
-class TicketStore:
-    """Short-lived single-use tickets for WebSockets (a browser cannot set their headers):
-    `issue(run_id, token_name)` after the caller's token was checked, `check(ticket, run_id)`
-    when the WebSocket opens."""
-
-    def __init__(self, ttl_s: float = 30.0):
-        self.ttl_s = ttl_s
-        self._tickets: dict[str, tuple[str, str, float]] = {}
-        self._lock = threading.Lock()  # issued from request threads, checked in the loop
-
-    def issue(self, run_id: str, token_name: str) -> str:
-        """A new ticket for one stream of `run_id`, valid `ttl_s` seconds."""
-        ticket = secrets.token_urlsafe(32)
-        now = time.monotonic()
-        with self._lock:
-            self._tickets = {k: v for k, v in self._tickets.items() if v[2] > now}
-            self._tickets[ticket] = (run_id, token_name, now + self.ttl_s)
-        return ticket
-
-    def check(self, ticket: str | None, run_id: str) -> str | None:
-        """The name of the token a ticket was issued to, using it up; None when it is unknown,
-        used, expired or for another run."""
-        if not ticket:
-            return None
-        with self._lock:
-            entry = self._tickets.pop(ticket, None)
-        if entry is None or entry[0] != run_id or entry[2] < time.monotonic():
-            return None
-        return entry[1]
-
-
-def origin_allowed(origin: str | None, allowed_hosts: Iterable[str]) -> bool:
-    """True for no Origin (not a browser) or one whose host is among `allowed_hosts`
-    (names or addresses, IPv6 with or without brackets; any port)."""
-    if origin is None:
-        return True
-    try:
-        host = urlsplit(origin).hostname
-    except ValueError:
-        return False
-    allowed = {h.strip("[]").lower() for h in allowed_hosts}
-    return host is not None and host.lower() in allowed
-
-
-def listening_socket(host: str, port: int, send_buffer_bytes: int = SEND_BUFFER_BYTES
-                     ) -> socket.socket:
-    """A bound, listening TCP socket whose connections have a fixed kernel send buffer (for
-    uvicorn's `fd` or `Server.serve(sockets=...)`). Left to autotuning the buffer grows to
-    megabytes, seconds of samples a client that stopped reading would get late instead of
-    being told they were lost; fixed, a stream's hidden backlog is this buffer plus the
-    client's receive buffer."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)  # inherited
-    sock.bind((host.strip("[]"), port))
-    sock.listen(128)
-    return sock
-
-
 # -- the route --------------------------------------------------------------------------------
-def _parse(params, columns: list[str] | None) -> tuple[list[str], int, int | None,
-                                                      list[FieldError]]:
-    """channels, decimation, from_tick from the query, and every error as {field, reason}."""
-    errors = []
-    known = [c for c in (columns or []) if c != "tick"]
-    raw = params.get("channels")
-    if raw is None:
-        channels = [c for c in known if c not in FIXED_COLUMNS]
-    else:
-        channels = list(dict.fromkeys(c.strip() for c in raw.split(",") if c.strip()))
-        unknown = [c for c in channels if c not in known]
-        if not channels:
-            errors.append(FieldError("channels", "no channel named (comma-separated names)"))
-        elif unknown:
-            errors.append(FieldError("channels", "unknown channel " + ", ".join(
-                repr(c) for c in unknown[:5]) + (" ..." if len(unknown) > 5 else "")
-                + " (GET /api/runs/{id}/symbols lists them)"))
-
-    def integer(name, default, lo):
-        text = params.get(name)
-        if text is None:
-            return default
-        try:
-            value = int(text)
-        except ValueError:
-            errors.append(FieldError(name, f"{text!r} is not an integer"))
-            return default
-        if value < lo:
-            errors.append(FieldError(name, f"{value} is below {lo}"))
-        return value
-
-    decimation = integer("decimation", 1, 1)
-    from_tick = integer("from_tick", None, 0)
-    return channels, decimation, from_tick, errors
-
-
 def _file_rows(path: str, first_tick: int, names: list[str], max_rows: int) -> np.ndarray:
     """The first (at most max_rows) records of the trace file from `first_tick` on, columns
     `names`; none when the file has none (yet)."""
@@ -560,7 +465,8 @@ def stream_router(resolve: Callable[[str], StreamSource], *, allowed_hosts: Iter
 
 async def _serve(ws: WebSocket, b: Broadcaster, run_id: str, queue_s: float):
     await b.ready.wait()
-    channels, decimation, from_tick, errors = _parse(ws.query_params, b.columns)
+    channels, decimation, from_tick, errors = parse_query(ws.query_params, b.columns,
+                                                         [x["name"] for x in b.symbols])
     if errors:
         await ws.send_text(encode_message("error", errors=[e.to_dict() for e in errors]))
         reason = "; ".join(f"{e.field}: {e.reason}" for e in errors)
