@@ -5,9 +5,8 @@ run sessions (paced lockstep of an example setup), served by a real uvicorn proc
 
 Routes: `POST /runs` {"setup": path, "duration_s": s} starts a run in a thread (session start,
 then finish) and returns its id; `GET /runs/{id}` its state, tick, ring and files; `POST
-/runs/{id}/stop`; `POST /runs/{id}/stream-ticket` a ticket; the stream router at `/api`.
-Tickets are required, as on a service bound beyond loopback; STREAM_APP_TICKET_TTL_S sets
-their lifetime (s).
+/runs/{id}/stop`; `POST /runs/{id}/stream-ticket?ttl_s=` a ticket; the stream router at
+`/api`. Tickets are required, as on a service bound beyond loopback.
 """
 
 import itertools
@@ -29,7 +28,7 @@ ALLOWED_HOSTS = ("localhost", "127.0.0.1", "[::1]")
 
 def make_app() -> FastAPI:
     root = Path(os.environ["STREAM_APP_DIR"])
-    tickets = TicketStore(ttl_s=float(os.environ.get("STREAM_APP_TICKET_TTL_S", "30")))
+    tickets = TicketStore()
     sessions: dict[str, RunSession] = {}
     records: dict[str, dict] = {}
     ids = itertools.count(1)
@@ -72,9 +71,9 @@ def make_app() -> FastAPI:
         return {"reply": sessions[run_id].stop(by="user")}
 
     @app.post("/runs/{run_id}/stream-ticket")
-    def ticket(run_id: str):
+    def ticket(run_id: str, ttl_s: float | None = None):
         if run_id not in sessions:
             raise HTTPException(404, f"no run {run_id!r}")
-        return {"ticket": tickets.issue(run_id, "test"), "expires_in_s": tickets.ttl_s}
+        return {"ticket": tickets.issue(run_id, "test", ttl_s)}
 
     return app

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SETUP = ROOT / "examples" / "joint-pd.toml"
 DURATION_S = 5.0
 FEW = ["left.q1", "left.q2", "right.q1", "left.tau1"]
-TICKET_TTL_S = 2.0
+TICKET_TTL_S = 0.5  # the expiring ticket's
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,6 @@ def server(tmp_path_factory):
     sock = listening_socket("127.0.0.1", 0)
     port = sock.getsockname()[1]
     env = dict(os.environ, STREAM_APP_DIR=str(tmp_path_factory.mktemp("stream")),
-               STREAM_APP_TICKET_TTL_S=str(TICKET_TTL_S),
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "--factory", "tests.stream_app:make_app",
@@ -59,8 +58,9 @@ def server(tmp_path_factory):
         proc.wait(20)
 
 
-def ticket(base: str, run_id: str) -> str:
-    r = httpx.post(f"{base}/runs/{run_id}/stream-ticket")
+def ticket(base: str, run_id: str, ttl_s: float | None = None) -> str:
+    r = httpx.post(f"{base}/runs/{run_id}/stream-ticket",
+                   params={} if ttl_s is None else {"ttl_s": ttl_s})
     r.raise_for_status()
     return r.json()["ticket"]
 
@@ -257,7 +257,7 @@ def test_missing_bad_used_expired_and_foreign_tickets_refused(server, streamed):
             assert json.loads(await ws.recv())["type"] == "start"
         codes["used"] = await _status(url(server, run_id, used))
         codes["other run"] = await _status(url(server, run_id, ticket(server, other)))
-        old = ticket(server, run_id)
+        old = ticket(server, run_id, TICKET_TTL_S)
         await asyncio.sleep(TICKET_TTL_S + 0.3)
         codes["expired"] = await _status(url(server, run_id, old))
         return codes

@@ -142,13 +142,15 @@ class TicketStore:
         self._tickets: dict[str, tuple[str, str, float]] = {}
         self._lock = threading.Lock()  # issued from request threads, checked in the loop
 
-    def issue(self, run_id: str, token_name: str) -> str:
-        """A new ticket for one stream of `run_id`, valid `ttl_s` seconds."""
+    def issue(self, run_id: str, token_name: str, ttl_s: float | None = None) -> str:
+        """A new ticket for one stream of `run_id`, valid `ttl_s` seconds (default the
+        store's)."""
         ticket = secrets.token_urlsafe(32)
         now = time.monotonic()
         with self._lock:
             self._tickets = {k: v for k, v in self._tickets.items() if v[2] > now}
-            self._tickets[ticket] = (run_id, token_name, now + self.ttl_s)
+            self._tickets[ticket] = (run_id, token_name,
+                                     now + (self.ttl_s if ttl_s is None else ttl_s))
         return ticket
 
     def check(self, ticket: str | None, run_id: str) -> str | None:
