@@ -123,7 +123,7 @@ async def client(base, run_id, *, wait_tick=None, stall_after_tick=None, small_b
         sock = socket.create_connection((host, int(port)))
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32 << 10)
     async with connect(url(base, run_id, ticket(base, run_id), **params), sock=sock,
-                       compression=None, max_queue=4 if small_buffers else 16,
+                       compression=None, max_queue=1 if small_buffers else 16,
                        open_timeout=60) as ws:
         await receive(ws, got, stall_after_tick, 2.0)
     return got
