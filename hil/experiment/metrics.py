@@ -101,6 +101,7 @@ class PhaseMetrics:
             "length_m": float(math.dist(self.start, self.target)),
             "final_error_m": float(self._last_err),
             "reached": reached,
+            "reach_tolerance_m": float(self.tolerance_m),
             "reach_time_s": reach_time,
             "path_deviation_m": float(self._path),
             "peak_speed_mps": float(self._speed),
@@ -113,6 +114,19 @@ def phase_metrics(t, x, xd, start, target, tolerance_m, Km=None, Bm=None, v0=Non
     acc = PhaseMetrics(start, target, tolerance_m, Km, Bm, v0)
     acc.add(t, x, xd)
     return acc.result()
+
+
+def reach_tolerance(expect: dict, arm: str, tolerance_m: float) -> float:
+    """The distance (m) within which `arm`'s target counts as reached: the largest final error
+    the setup's `[expect]` allows the arm (its own table's `final_error_max_m` first, then the
+    run-wide one), else the phase's `tolerance_m`. "reached" and the expectations then judge a
+    phase by the same limit: a final error they pass is a target reached."""
+    own = expect.get(arm)
+    if isinstance(own, dict) and own.get("final_error_max_m") is not None:
+        return float(own["final_error_max_m"])
+    if expect.get("final_error_max_m") is not None:
+        return float(expect["final_error_max_m"])
+    return tolerance_m
 
 
 def evaluate_expectations(expect: dict, summary: dict, keys: dict,

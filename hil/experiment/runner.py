@@ -26,6 +26,7 @@ import re
 import shutil
 import signal
 import sys
+import time
 from pathlib import Path
 
 from drivers.connect import check_links, rig_from_connection
@@ -84,6 +85,114 @@ def _log(msg: str):
         print(f"hil run: {msg}", file=sys.stderr, flush=True)
 
 
+# -- what a person sees while it runs -----------------------------------------------------------
+PROGRESS_S = 0.2  # how often the waiting loop looks at the run's tick (s)
+PLAIN_EVERY_S = 10.0  # without a terminal: a progress line this often (s of wall time)
+BAR_WIDTH = 30
+STAGES = {  # RunState -> the stage line of a run that reaches it
+    RunState.CONFIGURING: "configuring: drive set-up, counters, accelerometer calibration, the "
+                          "move to the start",
+    RunState.ARMED: "armed: holding the start pose",
+    RunState.HELD: "held: the pose holder holds the arms",
+    RunState.STOPPING: "stopping: bringing the arms to rest, then zero torque and servo off",
+}
+
+
+class Feedback:
+    """The run's stages on stderr, one line each (compiling kernels, configuring, running with
+    the run's time and its total, the end), and while it runs a progress bar updated in place
+    when stderr is a terminal, a plain line every PLAIN_EVERY_S otherwise; nothing at all
+    when not `enabled` (`--json`). Every write ignores a failing stream (a hung-up terminal:
+    EIO, EPIPE): the run and its safe stop never depend on printing."""
+
+    def __init__(self, enabled: bool, stream=None):
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        try:
+            self.tty = enabled and self.stream.isatty()
+        except (OSError, ValueError):
+            self.tty = False
+        self.session: RunSession | None = None
+        self._state = None
+        self._bar = False  # a bar is on the terminal's last line
+        self._t0 = self._last_plain = None
+
+    def _write(self, text: str):
+        with contextlib.suppress(OSError, ValueError):  # hung up or closed: run on, unseen
+            self.stream.write(text)
+            self.stream.flush()
+
+    def stage(self, text: str):
+        if self.enabled:
+            self._write(("\r\x1b[K" if self._bar else "") + f"hil run: {text}\n")
+            self._bar = False
+
+    def log(self, msg: str):
+        """The session's log callback: the line, then the stage the session has reached."""
+        if self._bar:
+            self._write("\r\x1b[K")
+            self._bar = False
+        _log(msg)
+        self.look()
+
+    def look(self):
+        """A stage line when the run's state changed since the last look."""
+        if self.session is None:
+            return
+        state = self.session.state
+        if state == self._state:
+            return
+        self._state = state
+        if state in STAGES:
+            self.stage(STAGES[state])
+        elif state == RunState.RUNNING and self._t0 is None:
+            self._t0 = self._last_plain = time.monotonic()
+            total = self.session.planned_ticks * self.session.setup.period_s
+            self.stage(f"running: {total:.3g} s of experiment "
+                       f"({self.session.planned_ticks} ticks)")
+
+    def progress(self):
+        """Called from the waiting loop: the stage if it changed, then the run's time."""
+        self.look()
+        session = self.session
+        tick = session.tick
+        if not self.enabled or tick is None or self._state not in (RunState.RUNNING,
+                                                                   RunState.HELD):
+            return
+        period = session.setup.period_s
+        total, now = session.planned_ticks * period, time.monotonic()
+        done = min(1.0, tick / session.planned_ticks)
+        text = (f"{'held' if self._state == RunState.HELD else 'running'} {tick * period:.1f} "
+                f"of {total:.1f} s ({done:4.0%}), wall {now - self._t0:.1f} s")
+        if self.tty:
+            full = round(done * BAR_WIDTH)
+            self._write(f"\r\x1b[Khil run: [{'#' * full}{'.' * (BAR_WIDTH - full)}] {text}")
+            self._bar = True
+        elif now - self._last_plain >= PLAIN_EVERY_S:
+            self._last_plain = now
+            self.stage(text)
+
+    def ended(self, line: dict):
+        """The last stage: how it ended and where its files are."""
+        where = f"trace {line.get('trace_file')}"
+        if line.get("flight_record"):
+            where += f", flight record {line['flight_record']}"
+        wall = line.get("wall_s")
+        took = f" after {wall:.1f} s" if isinstance(wall, int | float) else ""
+        self.stage(f"{line['state']}{took}: {line['experiment_ticks']} ticks; {where}")
+
+
+def _wait_running(session: RunSession, feedback: Feedback) -> float:
+    """The waiting loop of a started run: the progress every PROGRESS_S until the loop has
+    ended, at most the session's bound; the seconds of that bound left for finish()."""
+    end = time.monotonic() + session.bound_s
+    while not session.wait(min(PROGRESS_S, max(0.0, end - time.monotonic()))):
+        feedback.progress()
+        if time.monotonic() >= end:
+            break
+    return max(0.0, end - time.monotonic())
+
+
 # -- the command line ----------------------------------------------------------------------------
 def _format(line: dict) -> str:
     s = line["summary"]
@@ -98,6 +207,7 @@ def _format(line: dict) -> str:
              f"{line['ticks']} loop ticks, {line['late_ticks']} late, {line['overruns']} "
              f"overruns, {line['skipped_deadlines']} deadlines skipped; compute p50/p99/max "
              f"{_us(line['compute_us'])} us; trace {line['trace_file']}"]
+    lines += _files_and_link(line)
     if s["fault"]:
         lines.append(f"FAULT at {s['fault']['t_s']:.3f} s: {s['fault']['code']} "
                      f"({s['fault']['detail']})")
@@ -117,6 +227,23 @@ def _format(line: dict) -> str:
         lines.append(f"expect {e['key']} = {_num(e['limit'])}: got {_num(e['value'])} -> "
                      f"{verdict}")
     return "\n".join(lines)
+
+
+def _files_and_link(line: dict) -> list[str]:
+    """The text summary's lines on the flight record (when one was written) and on the I/O
+    board's link (when the run had one)."""
+    out = []
+    if line.get("flight_record"):
+        out.append(f"flight record {line['flight_record']} (the last seconds before the fault)")
+    bridge = line.get("bridge") or {}
+    if line.get("mode") == "free" and bridge.get("lost_frames") is not None:
+        link = (f"I/O board link: {bridge['lost_frames']} frames lost, "
+                f"{bridge['stale_frames']} ticks on a stale frame")
+        trips = (line.get("standin") or {}).get("watchdog_trips")
+        if trips is not None:
+            link += f"; the stand-in's watchdog tripped {trips} times during the run"
+        out.append(link)
+    return out
 
 
 def _num(v) -> str:
@@ -336,13 +463,18 @@ def _run(args) -> int:
         return refuse(FieldError("--rig", str(exc).removeprefix("--rig: ")))
     run_dir = (RunDirectory(args.out) if args.out is not None
                else RunDirectory.fresh("runs", setup.name))
+    feedback = Feedback(not args.json)
+    # The disk check builds the loop's parts here: their kernels compile on the first run
+    # in a tree (numba caches them for the next runs and the loop process).
+    feedback.stage("compiling the loop's kernels (about a minute on a tree's first run, "
+                   "cached after)")
     problem = check_out(run_dir.path, args.overwrite) or check_disk(setup, args.duration,
                                                                    run_dir.path)
     if problem is not None:
         return refuse(problem)
     try:
         session = RunSession(setup, run_dir, duration_s=args.duration, connection=connection,
-                             paced=args.paced, log=_log,
+                             paced=args.paced, log=feedback.log,
                              sim_args=sim_args_for(setup) if mode == "sim" else None,
                              profile=args.profile,
                              allow_loose_profile=args.allow_loose_profile)
@@ -359,11 +491,16 @@ def _run(args) -> int:
     # main() puts its own handlers back at the end.
     for s in STOP_SIGNALS:
         signal.signal(s, stop_on)
+    feedback.session = session
     try:
         with session:
             with _children_print_to_stderr():
-                session.start()
-            line = session.finish()
+                feedback.stage("starting the loop process")
+                started = session.start()
+            feedback.look()
+            left = _wait_running(session, feedback) if started else None
+            line = session.finish(left)
+            feedback.ended(line)
     except Busy as exc:  # another run holds the rig: nothing was started
         return refuse(FieldError("--rig", f"refused: {exc}"), holder=exc.holder)
     if line["state"] == RunState.INVALID.label:  # the loop child refused (a link, a spec)

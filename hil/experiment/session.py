@@ -469,6 +469,8 @@ class RunSession:
                         param_changes=(self.param_changes if result is None
                                        else result.get("param_log", [])),
                         trace_file=str(out.trace) if out.trace.exists() else None,
+                        flight_record=(str(out.flight_record) if out.flight_record.exists()
+                                       else None),
                         out_dir=str(out.path))
         line["param_log"] = self.param_log
         out.summary.write_text(json.dumps(line, indent=1))

@@ -18,7 +18,7 @@ import numpy as np
 from drivers.rig import ARMS
 from hil.experiment.controller import ENTRIES, ee_names
 from hil.experiment.dual_arm import DualArmMetrics, grasped_of
-from hil.experiment.metrics import PhaseMetrics, evaluate_expectations
+from hil.experiment.metrics import PhaseMetrics, evaluate_expectations, reach_tolerance
 from hil.experiment.setup import EXPECT_KEYS, Setup
 from hil.loop.symbols import arm_joint_names
 from hil.loop.trace_file import FLAG_HELD, FLAG_LATE, FLAG_OVERRUN, Trace
@@ -182,11 +182,11 @@ def summarize(setup: Setup, trace, fault: dict | None) -> tuple[dict, RunTraces,
                     minv = np.linalg.inv(_matrix(chunk, "M", rows[lo]))
                     km = minv @ _matrix(chunk, "K", rows[lo])
                     bm = minv @ _matrix(chunk, "B", rows[lo])
-                for a in range(len(ARMS)):
+                for a, arm in enumerate(ARMS):
                     if setup.phases[i].targets[a] is not None:
+                        tol = reach_tolerance(setup.expect, arm, setup.phases[i].tolerance_m)
                         acc[i, a] = PhaseMetrics(tr["x"][lo, a].copy(),
-                                                 tr["x_target"][lo, a].copy(),
-                                                 setup.phases[i].tolerance_m, km, bm,
+                                                 tr["x_target"][lo, a].copy(), tol, km, bm,
                                                  tr["xd"][lo, a].copy())
             for a in range(len(ARMS)):
                 if (i, a) in acc:
@@ -252,6 +252,19 @@ def _arm_line(summary: dict, arm: str, traces, a: int, tolerance: float) -> dict
             "reached": bool(err[-1] <= tolerance)}
 
 
+def bridge_counts(trace) -> dict:
+    """What the host saw of the I/O board's link over the run (the last record's
+    `rig.lost_frames`: frames missing from the board's sequence, `rig.stale_frames`: ticks that
+    reused a frame), None each when the trace has no such column. The board's watchdog trips
+    travel in its frames (drivers.bridge.UpFrame.watchdog_trips) but the loop does not publish
+    them: the stand-in's count is the run record's `standin` when the run started its `hil
+    sim`."""
+    out = {}
+    for key, col in (("lost_frames", "rig.lost_frames"), ("stale_frames", "rig.stale_frames")):
+        out[key] = int(trace.last(col)) if len(trace) and col in trace else None
+    return out
+
+
 def run_line(setup: Setup, summary: dict, traces: dict, expectations: list, trace,
              state: str, stopped_by: str | None = None, **extra) -> dict:
     """The one JSON object `hil run --json` prints (docs/loop.md "Headless runs"); `state`
@@ -278,7 +291,9 @@ def run_line(setup: Setup, summary: dict, traces: dict, expectations: list, trac
         "compute_us": percentiles(trace["compute_us"] if len(trace) else []),
         "lateness_us": percentiles(trace["lateness_us"] if len(trace) else []),
         "saturated_ticks": summary["saturated_ticks"],
-        "arms": {arm: _arm_line(summary, arm, traces, a, setup.phases[-1].tolerance_m)
+        "bridge": bridge_counts(trace),
+        "arms": {arm: _arm_line(summary, arm, traces, a,
+                                reach_tolerance(setup.expect, arm, setup.phases[-1].tolerance_m))
                  for a, arm in enumerate(ARMS)},
     }
     dual = summary["dual_arm"]

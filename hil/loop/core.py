@@ -117,6 +117,9 @@ class LoopResult:
     configure: dict = field(default_factory=dict)
     safe_stop: str = ""  # after a fault: what the safe stop did, or why it failed
     flight_record: dict = field(default_factory=dict)  # hil.loop.flight_record's summary
+    # The wall clock (Unix time, s) at tick 0's deadline: tick k started at t0 + (k + the
+    # deadlines skipped before it) T + its lateness. None when no tick ran.
+    t0_unix_s: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -170,6 +173,7 @@ class Loop:
         self.configure_report: dict = {}
         self.result: LoopResult | None = None
         self.flight_record: dict | None = None
+        self.t0_unix_s: float | None = None
         self.safe_stop: str | None = None
         self._recorder: ProcessWatch | None = None
 
@@ -374,6 +378,7 @@ class Loop:
         code, detail, stopped = None, "", False
         status = Status.OK
         pacer.start(delay_s=2 * cfg.spin_s)
+        self.t0_unix_s = time.time() + (pacer.t0_ns - clock()) * 1e-9
         while True:
             lateness = wait(tick) if paced else 0
             t_start = clock()
@@ -576,7 +581,8 @@ class Loop:
             transitions=[{"tick": t.tick, "from": t.source.label, "to": t.target.label,
                           "reason": t.reason} for t in sm.history],
             realtime=self.realtime_report.to_dict(), configure=self.configure_report,
-            safe_stop=self.safe_stop or "", flight_record=self.flight_record or {})
+            safe_stop=self.safe_stop or "", flight_record=self.flight_record or {},
+            t0_unix_s=self.t0_unix_s)
         self.commands.reply({"event": "ended", "state": sm.state.label, "ticks": self.ring.head,
                              "fault": fault, "fault_detail": sm.fault_detail,
                              "fault_tick": sm.fault_tick, "stopped_by": sm.stopped_by})
