@@ -271,28 +271,43 @@ def _names(trace: Trace, names) -> list[str]:
     return names
 
 
+def write_ascii(f, names, units, blocks, title: str, fmt: str = "%.9g"):
+    """TRACE30-style ASCII into the open text file `f`: '%' comment lines (`title`, the
+    column names, their units, "-" for none, a space as "*"), then one line per record of whitespace-separated
+    values of each block of `blocks` (loads with numpy.loadtxt(comments="%") or MATLAB
+    `load -ascii`). `fmt` "%.17g" writes every float64 exactly."""
+    f.write(f"% {title}\n")
+    f.write("% " + " ".join(names) + "\n")
+    # One word per unit, so that the line splits into the columns ("N m" as "N*m").
+    f.write("% " + " ".join(u.replace(" ", "*") or "-" for u in units) + "\n")
+    for block in blocks:
+        np.savetxt(f, block, fmt=fmt)
+
+
+def write_csv(f, names, units, blocks, fmt: str = "%.9g"):
+    """CSV into the open text file `f`: one header row `name [unit]` (the name alone without
+    a unit), then the records of each block of `blocks`."""
+    f.write(",".join(f"{n} [{u}]" if u else n for n, u in zip(names, units, strict=True))
+            + "\n")
+    for block in blocks:
+        np.savetxt(f, block, fmt=fmt, delimiter=",")
+
+
 def export_ascii(trace: Trace, path: str, names=None):
-    """TRACE30-style ASCII: '%' comment lines naming the columns and units, then one line per
-    sample of whitespace-separated values, time first (loads with numpy.loadtxt or MATLAB
-    `load -ascii`). Streams the trace chunk by chunk."""
-    names = _names(trace, names)
+    """The columns `names` of `trace`, time first, as `write_ascii` writes them. Streams the
+    trace chunk by chunk."""
+    names = ["t"] + _names(trace, names)
     with open(path, "w") as f:
-        f.write(f"% hil trace, {len(trace)} samples, period {trace.meta.get('period_s')} s\n")
-        f.write("% " + " ".join(["t"] + names) + "\n")
-        f.write("% " + " ".join([trace.unit("t")] + [trace.unit(n) or "-" for n in names])
-                + "\n")
-        for chunk in trace.chunks(["t"] + names):
-            np.savetxt(f, chunk, fmt="%.9g")
+        write_ascii(f, names, [trace.unit(n) for n in names], trace.chunks(names),
+                    f"hil trace, {len(trace)} samples, period {trace.meta.get('period_s')} s")
 
 
 def export_csv(trace: Trace, path: str, names=None):
-    """CSV with a header row `t [s],left.q1 [rad],...`. Streams the trace chunk by chunk."""
-    names = _names(trace, names)
-    heads = ["t [s]"] + [f"{n} [{trace.unit(n)}]" if trace.unit(n) else n for n in names]
+    """CSV with a header row `t [s],left.q1 [rad],...` (`write_csv`). Streams the trace chunk
+    by chunk."""
+    names = ["t"] + _names(trace, names)
     with open(path, "w") as f:
-        f.write(",".join(heads) + "\n")
-        for chunk in trace.chunks(["t"] + names):
-            np.savetxt(f, chunk, fmt="%.9g", delimiter=",")
+        write_csv(f, names, [trace.unit(n) for n in names], trace.chunks(names))
 
 
 def missing_ticks(trace: Trace) -> np.ndarray:
@@ -311,4 +326,5 @@ def missing_ticks(trace: Trace) -> np.ndarray:
 __all__ = ["FORMAT", "VERSION", "FLAG_LATE", "FLAG_OVERRUN", "FLAG_HELD", "FLAG_SKIPPED",
            "CHUNK_BYTES", "TraceFormatError", "Trace", "load_trace", "read_header",
            "file_header", "encode_header", "encode_records", "export_ascii", "export_csv",
+           "write_ascii", "write_csv",
            "missing_ticks"]
