@@ -273,9 +273,10 @@ def _names(trace: Trace, names) -> list[str]:
 
 def write_ascii(f, names, units, blocks, title: str, fmt: str = "%.9g"):
     """TRACE30-style ASCII into the open text file `f`: '%' comment lines (`title`, the
-    column names, their units, "-" for none, a space as "*"), then one line per record of whitespace-separated
-    values of each block of `blocks` (loads with numpy.loadtxt(comments="%") or MATLAB
-    `load -ascii`). `fmt` "%.17g" writes every float64 exactly."""
+    column names, their units, "-" for none, a space as "*"), then one line per record of
+    whitespace-separated values of each block of `blocks` (loads with
+    numpy.loadtxt(comments="%") or MATLAB `load -ascii`). `fmt` "%.17g" writes every float64
+    exactly."""
     f.write(f"% {title}\n")
     f.write("% " + " ".join(names) + "\n")
     # One word per unit, so that the line splits into the columns ("N m" as "N*m").

@@ -1,9 +1,9 @@
 """MF4 (`.mf4`, ASAM MDF 4.10 through asammdf): one channel group whose master channel is the
 ticks' real time t_real (s from tick 0's deadline; the file's start time is the run's t0),
 then `tick`, `t` (the nominal time k T) and every channel with its unit and description as
-the channel comment; the metadata is the header comment (JSON) and the attachments
-`setup.json`, `param_log.json` and `export.json`. The first block makes the group, each next
-one extends it (asammdf keeps the samples in a temporary file, not in memory).
+the channel comment; the metadata is in the embedded attachments `setup.json`,
+`param_log.json` and `export.json` (the whole metadata, also the header's comment text). The
+first block makes the group, each next one extends it.
 
 asammdf: `MDF("run.mf4").get("left.q1")` (samples, timestamps, unit); ControlDesk and CANape
 open the file directly.

@@ -7,10 +7,11 @@ Time columns:
 - `tick`: the tick number k;
 - `t` (s): the nominal time k T;
 - `t_real` (s): when tick k really started, from tick 0's deadline: (k + the deadlines skipped
-  before it) T + its lateness (hil.loop.timing.Pacer; the trace's `loop.skipped` and
-  `lateness_us`). Add the metadata's `t0_unix_s` (the wall clock at tick 0's deadline, the loop
-  result's) for the Unix time. An unpaced lockstep run waits for no deadline: its ticks ran as
-  fast as the computer could, and their real time is the nominal one.
+  before it) T + its lateness (hil.loop.timing.Pacer; the trace's `lateness_us` and the
+  previous record's `loop.skipped`). Add the metadata's `t0_unix_s` (the wall clock at tick
+  0's deadline, the loop result's) for the Unix time. An unpaced lockstep run waits for no
+  deadline: its ticks ran as fast as the computer could, and their real time is the nominal
+  one.
 
 Options: `channels` (names or shell-style globs, `left.*`; default every column but the time
 ones), `from_s` / `to_s` (a range of nominal time, both ends included), `max_points` (keep
@@ -133,10 +134,15 @@ class ExportSource:
                                   + self.channels))
         at = {n: i for i, n in enumerate(need)}
         cols = [at[c] for c in self.channels]
-        row = 0
+        row, before = 0, self._skipped_before()
         for block in trace.chunks(need):
             keep = np.arange((-row) % self.step, len(block), self.step)
             row += len(block)
+            # A record's `loop.skipped` counts the deadlines skipped up to its own tick's
+            # wait; its deadline is moved by those skipped before it: the previous record's.
+            counts = block[:, at["loop.skipped"]] if skipped else np.zeros(len(block))
+            shifted = np.concatenate(([before], counts[:-1]))
+            before = counts[-1]
             if not len(keep):
                 continue
             b = block[keep]
@@ -144,11 +150,17 @@ class ExportSource:
             tick = b[:, at["tick"]]
             out[:, 0] = tick
             out[:, 1] = tick * self.period_s
-            late = b[:, at["lateness_us"]] * 1e-6
-            out[:, 2] = ((tick + b[:, at["loop.skipped"]]) if skipped else tick) * self.period_s \
-                + late
+            out[:, 2] = (tick + shifted[keep]) * self.period_s + b[:, at["lateness_us"]] * 1e-6
             out[:, 3:] = b[:, cols]
             yield out
+
+    def _skipped_before(self) -> float:
+        """`loop.skipped` of the record before the range's first (0 from tick 0)."""
+        first = int(next(self.trace.chunks(["tick"], 1))[0, 0])
+        if first == 0 or "loop.skipped" not in self.trace:
+            return 0.0
+        prev = load_trace(str(self.run.trace), ["loop.skipped"], ticks=(first - 1, first))
+        return float(prev["loop.skipped"][0]) if len(prev) else 0.0
 
     def _meta(self, whole: Trace) -> dict:
         run = self.run
