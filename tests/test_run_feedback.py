@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 import pytest
-from test_run_cli import ROOT, SETUP, env, hil_run, one_line, write
+from test_run_cli import ROOT, SETUP, _stderr_until, env, hil_run, one_line, write
+from test_run_free import SETUP as FREE_SETUP
 from test_run_signals import finish, kill_group, start_run, wait_ticks
 
 from hil.loop.trace_file import load_trace
@@ -139,3 +140,29 @@ def test_a_faulted_runs_record_names_its_flight_record(tmp_path):
     tr = load_trace(str(flight))
     assert tr.meta["flight"]["fault"] == line["fault"] == "recorder_lost"
     assert json.loads((tmp_path / "run" / "summary.json").read_text()) == line
+
+
+def test_the_stand_ins_watchdog_trips_are_in_a_sim_runs_record(tmp_path):
+    """A run with `--rig sim` whose loop stops for 0.3 s (SIGSTOP) once it feeds the rig, six
+    times the vm profile's 50 ms bridge watchdog: the stand-in's watchdog trips while the run
+    goes on and the host's frames bring it back (the stall may fault the run: the record says
+    so either way); the record counts that trip apart from the one after the end."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", str(write(tmp_path, FREE_SETUP)), "--json",
+         "--rig", "sim", "--out", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env(), cwd=ROOT, process_group=0)
+    try:
+        words = next(line for line in _stderr_until(proc, "trace ", 240).splitlines()
+                     if "loop pid" in line).split()
+        loop = int(words[words.index("loop") + 2].rstrip(","))
+        os.kill(loop, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(loop, signal.SIGCONT)
+        line, _, _ = finish(proc, 120)
+    finally:
+        kill_group(proc)
+    assert line["mode"] == "free"
+    standin = line["standin"]
+    assert standin["watchdog_trips"] >= 1, standin
+    assert standin["watchdog_trips_after_end"] in (0, 1), standin
+    assert line["bridge"]["lost_frames"] is not None

@@ -51,7 +51,7 @@ from hil.experiment.controller import setup_parts
 from hil.experiment.dual_arm import start_rig
 from hil.experiment.rundir import RunDirectory
 from hil.experiment.setup import Setup
-from hil.experiment.summary import fault_of, run_line, summarize
+from hil.experiment.summary import fault_of, run_line, standin_counts, summarize
 from hil.loop import shm
 from hil.loop.commands import CommandClient
 from hil.loop.core import Loop, LoopConfig
@@ -381,6 +381,8 @@ class RunSession:
         watchdog = self.profile.bridge_watchdog_s
         if watchdog is not None and "--watchdog" not in args:  # the profile's bridge watchdog
             args = (*args, "--watchdog", f"{watchdog:g}")
+        if "--events" not in args:  # its watchdog's trips, for the run record's `standin`
+            args = (*args, "--events", str(self.out.sim_events))
         if self.setup.start is not None:  # the stand-in powers up at the setup's start
             self.out.sim_rig.write_text(json.dumps(
                 start_rig(RigDescription(), self.setup).to_dict()))
@@ -471,6 +473,7 @@ class RunSession:
                         trace_file=str(out.trace) if out.trace.exists() else None,
                         flight_record=(str(out.flight_record) if out.flight_record.exists()
                                        else None),
+                        standin=standin_counts(out.sim_events) if self.sim is not None else None,
                         out_dir=str(out.path))
         line["param_log"] = self.param_log
         out.summary.write_text(json.dumps(line, indent=1))

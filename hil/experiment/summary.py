@@ -10,6 +10,7 @@ trace file of any size is summarised in memory of about one float per grasped ti
 one chunk; the traces it returns are read when asked (`RunTraces`).
 """
 
+import json
 import math
 from collections.abc import Mapping
 
@@ -257,12 +258,29 @@ def bridge_counts(trace) -> dict:
     `rig.lost_frames`: frames missing from the board's sequence, `rig.stale_frames`: ticks that
     reused a frame), None each when the trace has no such column. The board's watchdog trips
     travel in its frames (drivers.bridge.UpFrame.watchdog_trips) but the loop does not publish
-    them: the stand-in's count is the run record's `standin` when the run started its `hil
-    sim`."""
+    them: the stand-in's count is the run record's `standin` (standin_counts) when the run
+    started its `hil sim`."""
     out = {}
     for key, col in (("lost_frames", "rig.lost_frames"), ("stale_frames", "rig.stale_frames")):
         out[key] = int(trace.last(col)) if len(trace) and col in trace else None
     return out
+
+
+def standin_counts(events_path) -> dict | None:
+    """What the `hil sim` a run started counted (its events file, docs/wire.md): the bridge
+    watchdog's trips the host's frames came back from (`watchdog_trips`: during the run) and
+    those they never did (`watchdog_trips_after_end`: once the loop's frames stopped), its
+    late ticks and the seconds it lost; None without the file."""
+    try:
+        with open(events_path) as f:
+            events = [json.loads(line) for line in f if line.endswith("\n")]
+    except (OSError, ValueError):
+        return None
+    trips = sum(e.get("event") == "watchdog_trip" for e in events)
+    cleared = sum(e.get("event") == "watchdog_clear" for e in events)
+    end = next((e for e in reversed(events) if e.get("event") == "exit"), {})
+    return {"watchdog_trips": cleared, "watchdog_trips_after_end": trips - cleared,
+            "late_ticks": end.get("late_ticks"), "lost_s": end.get("lost_s")}
 
 
 def run_line(setup: Setup, summary: dict, traces: dict, expectations: list, trace,

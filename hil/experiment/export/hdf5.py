@@ -23,7 +23,9 @@ META_KEYS = ("setup", "param_log", "param_changes", "software", "run")
 
 
 def write_h5(src: ExportSource, path):
-    with h5py.File(path, "w") as f:
+    # The chunk cache of each dataset holds the chunk being filled, no more: the memory is
+    # that of one block of the trace, however many channels.
+    with h5py.File(path, "w", rdcc_nbytes=2 * CHUNK_ROWS * 8) as f:
         f.attrs.update({"format": src.meta["format"], "version": src.meta["version"],
                         "setup_name": src.meta["setup_name"] or "",
                         "period_s": src.period_s,

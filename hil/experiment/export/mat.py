@@ -16,7 +16,7 @@ import scipy.io
 
 from hil.experiment.export.source import ExportSource
 
-GROUP_BYTES = 64 << 20
+GROUP_BYTES = 16 << 20
 NAME_MAX = 63  # MATLAB's namelengthmax
 
 
