@@ -464,12 +464,13 @@ def _run(args) -> int:
     run_dir = (RunDirectory(args.out) if args.out is not None
                else RunDirectory.fresh("runs", setup.name))
     feedback = Feedback(not args.json)
-    # The disk check builds the loop's parts here: their kernels compile on the first run
-    # in a tree (numba caches them for the next runs and the loop process).
-    feedback.stage("compiling the loop's kernels (about a minute on a tree's first run, "
-                   "cached after)")
-    problem = check_out(run_dir.path, args.overwrite) or check_disk(setup, args.duration,
-                                                                   run_dir.path)
+    problem = check_out(run_dir.path, args.overwrite)
+    if problem is None:
+        # The disk check builds the loop's parts here: their kernels compile on the first run
+        # in a tree (numba caches them for the next runs and the loop process).
+        feedback.stage("compiling the loop's kernels (about a minute on a tree's first run, "
+                       "cached after)")
+        problem = check_disk(setup, args.duration, run_dir.path)
     if problem is not None:
         return refuse(problem)
     try:
@@ -500,13 +501,13 @@ def _run(args) -> int:
             feedback.look()
             left = _wait_running(session, feedback) if started else None
             line = session.finish(left)
-            feedback.ended(line)
     except Busy as exc:  # another run holds the rig: nothing was started
         return refuse(FieldError("--rig", f"refused: {exc}"), holder=exc.holder)
     if line["state"] == RunState.INVALID.label:  # the loop child refused (a link, a spec)
         errors = [_cli_field(FieldError(**e)) for e in (session.loop_result or {}).get(
             "errors", [])]
         return refuse(*errors or [FieldError("--rig", line["fault_detail"] or "refused")])
+    feedback.ended(line)
     if args.json:
         print(json.dumps(line, allow_nan=False), flush=True)
     else:

@@ -1,13 +1,14 @@
 """MCAP (`.mcap`, the mcap library's writer): one message per tick on the topic `/hil/trace`,
 JSON encoded with a JSON Schema (`hil.trace`): `tick`, `t`, `t_real` and every channel, nested
 at its dots (`left.q1` is `{"left": {"q1": ...}}`, the message path `/hil/trace.left.q1` in
-Foxglove and PlotJuggler); each property's schema carries its `unit` and `description`. Log
-and publish time: the tick's real time, t0_unix_s + t_real, in ns (t_real alone when the run
-has no t0). Metadata records: `hil.setup`, `hil.param_log`, `hil.software`, `hil.units`,
+Foxglove and PlotJuggler); a NaN or an infinity is null (JSON has neither); each property's
+schema carries its `unit` and `description`. Log and publish time: the tick's real time,
+t0_unix_s + t_real, in ns (t_real alone when the run has no t0). Metadata records: `hil.setup`, `hil.param_log`, `hil.software`, `hil.units`,
 `hil.export` (JSON text each); the setup also as the attachment `setup.json`.
 """
 
 import json
+import math
 
 from mcap.writer import Writer
 
@@ -26,7 +27,7 @@ def _schema(src: ExportSource) -> dict:
         node = root
         for part in path[:-1]:
             node = node["properties"].setdefault(part, {"type": "object", "properties": {}})
-        node["properties"][path[-1]] = {"type": "number", "unit": src.units[name],
+        node["properties"][path[-1]] = {"type": ["number", "null"], "unit": src.units[name],
                                         "description": src.descriptions[name]}
     return dict(root, title=SCHEMA)
 
@@ -55,7 +56,7 @@ def write_mcap(src: ExportSource, path):
                     node = msg
                     for part in p[:-1]:
                         node = node.setdefault(part, {})
-                    node[p[-1]] = v
+                    node[p[-1]] = v if math.isfinite(v) else None  # JSON has no NaN
                 at = t0_ns + round(row[2] * 1e9)
                 w.add_message(channel, at, json.dumps(msg).encode(), at, seq)
                 seq += 1
