@@ -3,8 +3,9 @@ JSON encoded with a JSON Schema (`hil.trace`): `tick`, `t`, `t_real` and every c
 at its dots (`left.q1` is `{"left": {"q1": ...}}`, the message path `/hil/trace.left.q1` in
 Foxglove and PlotJuggler); a NaN or an infinity is null (JSON has neither); each property's
 schema carries its `unit` and `description`. Log and publish time: the tick's real time,
-t0_unix_s + t_real, in ns (t_real alone when the run has no t0). Metadata records: `hil.setup`, `hil.param_log`, `hil.software`, `hil.units`,
-`hil.export` (JSON text each); the setup also as the attachment `setup.json`.
+t0_unix_s + t_real, in ns (t_real alone when the run has no t0). Metadata records:
+`hil.setup`, `hil.param_log`, `hil.software`, `hil.units`, `hil.export` (JSON text each); the
+setup also as the attachment `setup.json`.
 """
 
 import json
