@@ -19,19 +19,9 @@ import threading
 import time
 
 import canopen
-from canopen.objectdictionary import (
-    INTEGER8,
-    INTEGER16,
-    INTEGER32,
-    UNSIGNED8,
-    UNSIGNED16,
-    UNSIGNED32,
-    ODArray,
-    ODRecord,
-    ODVariable,
-)
 from canopen.sdo import SdoAbortedError
 
+from firmware_sim.cia402_od import build_dictionary
 from firmware_sim.faults import FaultPlan
 
 # CiA 402 states and their statusword (bit 9 remote always set).
@@ -69,65 +59,8 @@ QUICK_STOP_GAIN = 5.0
 # Statusword bits 14-15 (manufacturer specific) carry the low bits of the SYNC counter the
 # TPDO answers, so the host can tell a late TPDO from the one it is waiting for.
 SYNC_TAG_SHIFT = 14
-
-
-def _var(index, subindex, name, data_type, access="rw", default=0):
-    v = ODVariable(name, index, subindex)
-    v.data_type = data_type
-    v.access_type = access
-    v.default = default
-    return v
-
-
-def build_dictionary(node_id: int, rated_torque_mnm: int) -> canopen.ObjectDictionary:
-    """The drive's object dictionary (every object the stand-in implements)."""
-    od = canopen.ObjectDictionary()
-    od.node_id = node_id
-    plain = [
-        (0x1000, "Device type", UNSIGNED32, "ro", 0x00020192),  # CiA 402 servo drive
-        (0x1001, "Error register", UNSIGNED8, "ro", 0),
-        (0x1005, "COB-ID SYNC", UNSIGNED32, "ro", 0x80),
-        (0x1017, "Producer heartbeat time", UNSIGNED16, "rw", 0),
-        (0x1019, "Synchronous counter overflow value", UNSIGNED8, "ro", 240),
-        (0x2100, "SYNC timeout", UNSIGNED16, "rw", 100),  # ms, manufacturer specific
-        (0x603F, "Error code", UNSIGNED16, "ro", 0),
-        (0x6007, "Abort connection option code", INTEGER16, "rw", 3),
-        (0x6040, "Controlword", UNSIGNED16, "rw", 0),
-        (0x6041, "Statusword", UNSIGNED16, "ro", 0),
-        (0x605A, "Quick stop option code", INTEGER16, "rw", 2),
-        (0x6060, "Modes of operation", INTEGER8, "rw", 0),
-        (0x6061, "Modes of operation display", INTEGER8, "ro", 0),
-        (0x6064, "Position actual value", INTEGER32, "ro", 0),
-        (0x6071, "Target torque", INTEGER16, "rw", 0),
-        (0x6072, "Max torque", UNSIGNED16, "rw", 1000),
-        (0x6076, "Motor rated torque", UNSIGNED32, "ro", rated_torque_mnm),
-        (0x6077, "Torque actual value", INTEGER16, "ro", 0),
-        (0x6087, "Torque slope", UNSIGNED32, "rw", 10000),  # per mille / s
-        (0x6502, "Supported drive modes", UNSIGNED32, "ro", (1 << 3) | (1 << 9)),
-    ]
-    for index, name, dtype, access, default in plain:
-        od.add_object(_var(index, 0, name, dtype, access, default))
-    hb = ODArray("Consumer heartbeat time", 0x1016)
-    hb.add_member(_var(0x1016, 0, "Number of entries", UNSIGNED8, "ro", 1))
-    hb.add_member(_var(0x1016, 1, "Consumer 1", UNSIGNED32, "rw", 0))  # node << 16 | ms
-    od.add_object(hb)
-    ident = ODRecord("Identity object", 0x1018)
-    for sub, name, value in ((0, "Number of entries", 2), (1, "Vendor-ID", 0),
-                             (2, "Product code", 0x0402)):
-        ident.add_member(_var(0x1018, sub, name, UNSIGNED32 if sub else UNSIGNED8, "ro",
-                              value))
-    od.add_object(ident)
-    pdos = [(0x1400, 0x200, None), (0x1600, None, (0x60400010, 0x60710010)),
-            (0x1800, 0x180, None), (0x1A00, None, (0x60410010, 0x60770010, 0x60640020))]
-    for index, cob, mapping in pdos:
-        rec = ODRecord(f"PDO parameter {index:04X}", index)
-        entries = (cob + node_id, 1) if mapping is None else mapping
-        rec.add_member(_var(index, 0, "Number of entries", UNSIGNED8, "ro", len(entries)))
-        for sub, value in enumerate(entries, 1):
-            dtype = UNSIGNED8 if mapping is None and sub == 2 else UNSIGNED32
-            rec.add_member(_var(index, sub, f"Entry {sub}", dtype, "ro", value))
-        od.add_object(rec)
-    return od
+WARNING_BIT = 1 << 7  # statusword: a warning is latched (0x603F), the drive runs on
+FOLLOWS_TARGET_BIT = 1 << 12  # statusword in mode 10: the target torque is followed
 
 
 class Cia402Drive:
@@ -153,38 +86,61 @@ class Cia402Drive:
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         self._lock = threading.RLock()
-        self.state = SWITCH_ON_DISABLED
-        self.mode = 0
-        self.controlword = 0
-        self.target = 0  # per mille, applied
-        self._rpdo = None  # (controlword, target) received, applied at the next SYNC
-        self.max_torque = 1000
-        self.torque_slope = 10000
-        self.sync_timeout_ms = 100
-        self.abort_option = 3
-        self.quick_stop_option = 2
-        self._qs_demand = 0.0  # per mille: the torque ramp of quick stop options 1 and 5
-        self.heartbeat_consumer = 0
-        self.error_code = 0
-        self.error_register = 0
-        self.demand = 0.0  # per mille, after the profile ramp
+        self.heartbeat_consumer = 0  # 0x1016:1
+        self._comm_lost = set()
+        self._power_on_application()
+        self._power_on_communication()
         self.torque_actual = 0.0  # N m the motor makes (motor frame)
         self.position = 0  # counts, motor frame
         self.qd = 0.0  # rad/s, motor frame
         self.t = 0.0  # plant time of the last supervise
-        self.last_sync_t: float | None = None
-        self.last_heartbeat: float | None = None  # monotonic s
-        self._comm_lost = set()
         self._hb_silenced = False
         self.syncs = 0
         # Faults, lost connections, quick stops and their end, each a dict with its plant
         # time `t`: the stand-in process drains them into its events file (server.py).
         self.events = collections.deque(maxlen=EVENTS_KEPT)
 
+    def _power_on_application(self):
+        """The drive profile's objects (0x2000-0x9FFF), the state machine and the latched
+        errors at their power-on values, the dictionary's defaults: at power-on and on NMT
+        reset node."""
+        od = self.node.object_dictionary
+        self.state = SWITCH_ON_DISABLED  # not ready to switch on passes at once
+        self.mode = od[0x6060].default
+        self.controlword = od[0x6040].default
+        self.target = od[0x6071].default  # per mille, applied
+        self._rpdo = None  # (controlword, target) received, applied at the next SYNC
+        self.max_torque = od[0x6072].default
+        self.torque_slope = od[0x6087].default
+        self.sync_timeout_ms = od[0x2100].default
+        self.abort_option = od[0x6007].default
+        self.quick_stop_option = od[0x605A].default
+        self._qs_demand = 0.0  # per mille: the torque ramp of quick stop options 1 and 5
+        self.error_code = od[0x603F].default
+        self.error_register = od[0x1001].default
+        self.warning = False  # statusword bit 7: an error latched that did not stop the drive
+        self.demand = 0.0  # per mille, after the profile ramp
+
+    def _power_on_communication(self):
+        """The communication objects (0x1000-0x1FFF) at their power-on values, every value
+        written to them by SDO forgotten (0x1017 producer heartbeat 0: none; 0x1016 consumer
+        off), and the communication watchdogs idle: at power-on, on NMT reset node and on
+        reset communication."""
+        for index in [i for i in self.node.data_store if i < 0x2000]:
+            del self.node.data_store[index]
+        self._consume_heartbeat(self.node.object_dictionary[0x1016][1].default)
+        self.last_sync_t: float | None = None  # plant time of the last SYNC watched
+        self.last_heartbeat: float | None = None  # monotonic s
+        self._comm_lost.clear()
+
     # -- CAN side -------------------------------------------------------------------------
     def attach(self, network: canopen.Network):
         """Put the drive on a network; it boots into NMT pre-operational."""
         network.add_node(self.node)
+        # CiA 301: a node in NMT stopped takes part in NMT and heartbeat only, so its SDO
+        # server goes behind the NMT state (canopen's answers in every state).
+        network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        network.subscribe(self.node.sdo.rx_cobid, self._on_sdo)
         network.subscribe(0x200 + self.node_id, self._on_rpdo)
         network.subscribe(0x80, self._on_sync)
         network.subscribe(0, self._on_nmt)
@@ -195,16 +151,30 @@ class Cia402Drive:
         self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the heartbeat (0x1017)
 
     def _on_nmt(self, can_id, data, timestamp):
+        """After canopen's NMT slave took the command: any NMT command restarts the SYNC
+        watch (from the next SYNC in operational); reset node (0x81) restores every object's
+        power-on value, reset communication (0x82) those of 0x1000-0x1FFF; both boot again."""
         cmd, node = struct.unpack_from("BB", data)
-        if node in (0, self.node_id) and cmd in (0x81, 0x82):
-            with self._lock:
-                if cmd == 0x81:  # reset node: the application restarts too
-                    self.state = SWITCH_ON_DISABLED
-                    self.mode = 0
-                    self.error_code = self.error_register = 0
-                self.last_sync_t = self.last_heartbeat = None
-                self._comm_lost.clear()
+        if node not in (0, self.node_id):
+            return
+        with self._lock:
+            self.last_sync_t = None
+            if cmd == 0x81:
+                self.node.data_store.clear()
+                self._power_on_application()
+            if cmd in (0x81, 0x82):
+                self._power_on_communication()
+        if cmd in (0x81, 0x82):
             self._boot()
+
+    def _on_sdo(self, can_id, data, timestamp):
+        if self.node.nmt.state != "STOPPED":
+            self.node.sdo.on_request(can_id, data, timestamp)
+
+    def _send_emcy(self, code: int, register: int):
+        """An EMCY (code 0: error reset), unless NMT stopped, where a node sends none."""
+        if self.node.nmt.state != "STOPPED":
+            self.node.emcy.send(code, register)
 
     def _operational(self) -> bool:
         return self.node.nmt.state == "OPERATIONAL"
@@ -291,7 +261,15 @@ class Cia402Drive:
     # -- state machine --------------------------------------------------------------------
     @property
     def statusword(self) -> int:
-        return STATUSWORD[self.state]
+        """The state's statusword, with bit 7 (warning) while a warning is latched and bit 12
+        in cyclic synchronous torque mode while operation is enabled: the drive follows the
+        target torque (CiA 402 cst: "target torque used as input to the torque loop")."""
+        sw = STATUSWORD[self.state]
+        if self.warning:
+            sw |= WARNING_BIT
+        if self.state == ENABLED and self.mode == MODE_CYCLIC_TORQUE:
+            sw |= FOLLOWS_TARGET_BIT
+        return sw
 
     @property
     def alarm_output(self) -> bool:
@@ -306,11 +284,12 @@ class Cia402Drive:
         if rising_reset:
             latched = self.error_code
             self.error_code = self.error_register = 0
+            self.warning = False
             self._comm_lost.clear()
             if s == FAULT:
                 self.state = SWITCH_ON_DISABLED
             if s == FAULT or latched:
-                self.node.emcy.reset()  # EMCY 0x0000: no error any more (CiA 301)
+                self._send_emcy(0, 0)  # EMCY 0x0000: no error any more (CiA 301)
             return
         if cw & 0x80:
             return
@@ -332,6 +311,7 @@ class Cia402Drive:
                                            and self.quick_stop_option in QUICK_STOP_STAYS):
             self.state = ENABLED  # switch on + enable operation; from quick stop: 0x605A 5, 6
             self.demand = 0.0
+            self.last_sync_t = None  # SYNC watched from the first one in operation enabled
 
     def _quick_stop(self, cause: str):
         """Operation enabled -> quick stop active; 0x605A says how it ends (option 0: at once
@@ -355,7 +335,7 @@ class Cia402Drive:
             self.error_code = code
             self.error_register = ERROR_REGISTER.get(code, 0x01)
             self._event("can_fault", code=code)
-        self.node.emcy.send(code, self.error_register)
+        self._send_emcy(code, self.error_register)
 
     def warn(self, code: int):
         """An EMCY without a change of state (a warning: the drive runs on); 0x603F latches it
@@ -363,8 +343,9 @@ class Cia402Drive:
         with self._lock:
             self.error_code = code
             self.error_register = ERROR_REGISTER.get(code, 0x01)
+            self.warning = True
             self._event("can_emcy", code=code)
-        self.node.emcy.send(code, self.error_register)
+        self._send_emcy(code, self.error_register)
 
     def _communication_lost(self, code: int):
         """0x6007's reaction to a lost SYNC or heartbeat: 1 fault, 2 disable voltage,
@@ -381,11 +362,13 @@ class Cia402Drive:
             return
         self.error_code = code
         self.error_register = ERROR_REGISTER[code]
-        if self.abort_option == 2 and self.state in (READY, SWITCHED_ON, ENABLED):
+        if self.abort_option == 0:  # no reaction: the drive runs on, warning
+            self.warning = True
+        elif self.abort_option == 2 and self.state in (READY, SWITCHED_ON, ENABLED):
             self.state = SWITCH_ON_DISABLED
         elif self.abort_option == 3:
             self._command(0x02, cause=what)
-        self.node.emcy.send(code, self.error_register)
+        self._send_emcy(code, self.error_register)
 
     # -- plant side -----------------------------------------------------------------------
     def _torque_permille(self) -> int:
@@ -428,7 +411,10 @@ class Cia402Drive:
             if abs(qd) > self.qd_max and self.state != FAULT:
                 emcy.append(EMCY_OVER_SPEED)
             self._inject(t)
+            # SYNC is watched only where it drives the torque: NMT operational, operation
+            # enabled (a disabled or pre-operational node owes no SYNC-lost EMCY).
             if (self.last_sync_t is not None and EMCY_SYNC not in self._comm_lost
+                    and self.state == ENABLED and self._operational()
                     and t - self.last_sync_t > self.sync_timeout_ms / 1000):
                 self._communication_lost(EMCY_SYNC)
             ms = self.heartbeat_consumer & 0xFFFF
