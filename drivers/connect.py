@@ -40,9 +40,23 @@ def rig_from_connection(connection: dict) -> RigDescription:
     return RigDescription.from_dict(data) if data else RigDescription()
 
 
-def check_links(rig: RigDescription, connection: dict) -> set[str]:
+def check_period(rig: RigDescription, period_s: float | None):
+    """RigDescriptionError (field `period_s`) when the control period `period_s` (s) is
+    shorter than the rig's `min_period_s` (None: nothing to check)."""
+    bound = rig.min_period_s
+    if period_s is not None and bound is not None and period_s < bound * (1 - 1e-9):
+        raise RigDescriptionError("period_s", f"{period_s * 1e3:g} ms is shorter than the "
+                                  f"control period rig {rig.name!r} sustains, "
+                                  f"{bound * 1e3:g} ms (its min_period_s: the links' per-tick "
+                                  f"cost, docs/wire.md)")
+
+
+def check_links(rig: RigDescription, connection: dict,
+                period_s: float | None = None) -> set[str]:
     """The drive kinds the rig uses; RigDescriptionError (the link's key) when the connection
-    lacks a link they need."""
+    lacks a link they need, or (field `period_s`) when `period_s` is shorter than the rig
+    sustains (`check_period`)."""
+    check_period(rig, period_s)
     uses = {j.drive for j in rig.joints}
     if not isinstance(connection.get("bridge"), dict) or "port" not in connection["bridge"]:
         raise RigDescriptionError("bridge", "the connection needs a bridge link with a port")
@@ -65,7 +79,7 @@ def open_rig_io(rig: RigDescription, connection: dict, chain_timeout_s: float = 
     Without either, every exchange waits up to `reply_timeout_s` for its answer, as a
     caller that does not pace ticks (a script, a set-up tool) wants; a real-time loop
     should pass its period."""
-    uses = check_links(rig, connection)
+    uses = check_links(rig, connection, period_s)
     links = []
     try:
         bridge = connection["bridge"]

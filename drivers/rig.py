@@ -5,6 +5,7 @@ A description is plain data (a TOML table or JSON object in the service); `RigDe
 from_dict` refuses unknown keys and bad values with the field named.
 """
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass, field, fields
 
@@ -17,6 +18,10 @@ DRIVE_KINDS = ("nsk", "cia402")
 # Datasheet values of Table D-2: volts at 0 g and V/g, the host's defaults per type.
 ACCEL_DATASHEETS = {"NOVA": (2.5, 1.25), "ACCESS": (2.5, 2.0)}
 N_DAC, N_COUNTERS, N_ADC = 8, 8, 8  # channels of the I/O bridge
+# The shortest control period (s) of a rig of four CiA-402 drives behind the stand-in's CAN
+# server (python-can-remote over TCP): one tick's RPDOs, SYNC and TPDOs, measured with
+# bench/can_tick.py (docs/wire.md, "The CAN rig's control period").
+CAN_REMOTE_PERIOD_S = 2e-3
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,9 @@ class RigDescription:
     name: str = "thesis"
     joints: tuple[JointConfig, ...] = field(default_factory=thesis_joints)
     accels: tuple[AccelConfig, ...] = field(default_factory=thesis_accels)
+    # The shortest control period (s) the rig's links sustain; a setup with a shorter
+    # period_s is refused on it (drivers.connect.check_links). None: no bound stated.
+    min_period_s: float | None = None
 
     def __post_init__(self):
         validate(self)
@@ -112,8 +120,27 @@ class RigDescription:
                        for i, d in enumerate(data.get("joints", [])))
         accels = tuple(_build(AccelConfig, d, f"accels[{i}]")
                        for i, d in enumerate(data.get("accels", [])))
+        period = data.get("min_period_s")
+        if period is not None and (not isinstance(period, int | float)
+                                   or isinstance(period, bool)):
+            raise RigDescriptionError("rig.min_period_s", f"must be a number of seconds or "
+                                                          f"null, got {period!r}")
         return cls(name=str(data.get("name", "rig")), joints=joints or thesis_joints(),
-                   accels=accels if "accels" in data else thesis_accels())
+                   accels=accels if "accels" in data else thesis_accels(),
+                   min_period_s=None if period is None else float(period))
+
+    def on_can_drives(self) -> "RigDescription":
+        """This rig with every joint on a CiA-402 drive, node ids 1..4 in the order left
+        shoulder, left elbow, right shoulder, right elbow, and the control period of such a
+        rig behind the stand-in's CAN server (CAN_REMOTE_PERIOD_S, or the rig's own if
+        longer); named "<name>-cia402"."""
+        order = sorted(self.joints, key=lambda j: (ARMS.index(j.arm), j.joint))
+        axes = {(j.arm, j.joint): k + 1 for k, j in enumerate(order)}
+        joints = tuple(dataclasses.replace(j, drive="cia402", axis=axes[(j.arm, j.joint)])
+                       for j in self.joints)
+        return dataclasses.replace(self, name=f"{self.name}-cia402", joints=joints,
+                                   min_period_s=max(self.min_period_s or 0.0,
+                                                    CAN_REMOTE_PERIOD_S))
 
 
 def _check_keys(data, allowed, where):
@@ -142,6 +169,10 @@ def _build(kind, data, where):
 def validate(rig: RigDescription):
     """Raise RigDescriptionError naming the first bad field."""
     seen: dict[tuple[str, int], str] = {}
+    if rig.min_period_s is not None and not (math.isfinite(rig.min_period_s)
+                                             and rig.min_period_s > 0):
+        raise RigDescriptionError("rig.min_period_s", f"must be a finite number of seconds > 0, "
+                                                      f"got {rig.min_period_s}")
 
     def claim(kind, channel, limit, where):
         if not 0 <= channel < limit:

@@ -26,7 +26,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 
-from drivers.errors import LinkOpenError
+from drivers.errors import LinkOpenError, RigDescriptionError
 from hil.errors import SetupInvalid
 from hil.experiment.controller import free_parts, lockstep_parts
 from hil.experiment.demo_parts import free_demo, lockstep_demo
@@ -76,6 +76,8 @@ def loop_main(spec: dict) -> int:
         except LinkOpenError as exc:  # the connection's fault, not the run's: refused
             raise SetupInvalid([(f"connection.{exc.link}",
                                     f"cannot open {exc.address}: {exc.reason}")]) from exc
+        except RigDescriptionError as exc:  # the rig refuses the setup (its period_s)
+            raise SetupInvalid([(exc.field, exc.reason)]) from exc
     except SetupInvalid as exc:
         print(f"hil loop: {exc}", file=sys.stderr, flush=True)
         _write_result(s.result_path, {"state": "invalid", "ticks": 0, **exc.to_dict()})

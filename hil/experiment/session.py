@@ -43,8 +43,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers.connect import check_period, rig_from_connection
+from drivers.errors import RigDescriptionError
 from drivers.rig import RigDescription
-from hil.errors import IllegalStateMove
+from hil.errors import IllegalStateMove, SetupInvalid
 from hil.experiment.child import LoopProcess
 from hil.experiment.claim import Claim, claim_connection
 from hil.experiment.controller import setup_parts
@@ -157,7 +159,8 @@ class RunSession:
     `duration_s` (s) replaces the setup's duration; `log` takes the session's progress lines.
     `profile`: the safety profile's name, which overrides the setup's `profile` (module
     docstring); `allow_loose_profile` lets one looser than `rig` run on a connection.
-    SetupInvalid (field `--profile` or `profile`) for a profile refused.
+    SetupInvalid (field `--profile` or `profile`) for a profile refused, (field `period_s`)
+    for a period shorter than the connection's rig sustains (its `min_period_s`).
     """
 
     def __init__(self, setup: Setup, out, *, duration_s: float | None = None,
@@ -168,6 +171,11 @@ class RunSession:
                 else "lockstep")
         self.profile, self.profile_why = choose_profile(kind, profile, setup.profile,
                                                         allow_loose_profile)
+        if connection is not None:  # the setup meets its rig: a period the rig cannot hold
+            try:
+                check_period(rig_from_connection(connection), setup.period_s)
+            except RigDescriptionError as exc:
+                raise SetupInvalid([(exc.field, exc.reason)]) from None
         self.setup = setup
         self.out = out if isinstance(out, RunDirectory) else RunDirectory(out)
         self.duration_s = duration_s

@@ -19,7 +19,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from drivers.rig import RigDescription
+from drivers.rig import CAN_REMOTE_PERIOD_S, RigDescription
 from hil.safety.processes import ignore_terminal_signals, parent_alive
 from hil.safety.profiles import PROFILES, VM
 from hil.standin import (
@@ -42,6 +42,11 @@ PARENT_POLL_S = 0.1
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil sim", description=__doc__.split("\n\n")[0])
     p.add_argument("--rig", type=Path, help="rig description, JSON or TOML (default: thesis)")
+    p.add_argument("--drives", choices=("cia402",), default=None,
+                   help="cia402: every joint of the rig on a CiA-402 drive on CAN (node ids "
+                        "1-4), behind a CAN server, with the rig's control period for CAN "
+                        f"drives ({CAN_REMOTE_PERIOD_S * 1e3:g} ms; default: the drives the "
+                        "rig describes, the thesis's NSK chain)")
     p.add_argument("--period", type=float, default=1e-3, help="plant tick, s (default 0.001)")
     p.add_argument("--profile", choices=WATCHDOG_PROFILES, default=VM.name,
                    help="safety profile whose bridge watchdog the stand-in has (hil.safety."
@@ -106,6 +111,8 @@ def main(argv=None) -> int:
           file=sys.stderr, flush=True)
     try:
         rig = load_rig(args.rig) if args.rig else RigDescription()
+        if args.drives == "cia402":
+            rig = rig.on_can_drives()
         faults = parse_faults(args.fault)
         config = standin_config(rig, plant_config(friction=not args.no_friction),
                                 antialias_r_ohm=args.antialias_r_ohm, seed=args.seed,
