@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 
 import can
+import can_remote
 import canopen
 from can.broadcastmanager import ThreadBasedCyclicSendTask
 
@@ -53,6 +54,30 @@ logger = logging.getLogger(__name__)
 HOST_NODE_ID = 0x7F
 # The receive thread's longest wait: it bounds how long disconnecting takes (canopen: 1 s).
 NOTIFIER_CYCLE_S = 0.05
+
+
+class RemoteBus(can_remote.RemoteBus):
+    """python-can-remote's client bus with python-can's own thread-based periodic tasks.
+
+    python-can-remote 0.3's periodic task cannot be modified: its `modify_data` stops the
+    task on the server, then fails (TypeError) before starting it again, so canopen's
+    `PdoMap.start()` followed by a change of a mapped value (`rpdo[1]["Controlword"].raw =
+    ...`, which BaseNode402 does on every state change) raises and leaves the PDO unsent
+    (docs/wire.md). Here a periodic message is sent by a thread of this process through
+    `send`, whose one lock keeps it and every other message whole on the websocket."""
+
+    def __init__(self, channel, **config):
+        self._send_lock = threading.Lock()
+        super().__init__(channel, **config)
+
+    def send(self, msg, timeout=None):
+        with self._send_lock:
+            super().send(msg, timeout)
+
+    def _send_periodic_internal(self, msgs, period, duration=None, autostart=True,
+                                modifier_callback=None):
+        return can.BusABC._send_periodic_internal(self, msgs, period, duration, autostart,
+                                                  modifier_callback)
 
 
 def state_of(statusword: int) -> str:
@@ -140,8 +165,10 @@ class Cia402Chain(DriveChain):
 
     @classmethod
     def open(cls, interface: str, channel: str, node_ids, **options) -> "Cia402Chain":
-        """Connect to a python-can bus (virtual, remote, socketcan, ...) and the drives."""
-        bus = can.Bus(interface=interface, channel=channel)
+        """Connect to a python-can bus (virtual, remote, socketcan, ...) and the drives;
+        `remote` is python-can-remote through `RemoteBus`."""
+        bus = RemoteBus(channel) if interface == "remote" else can.Bus(interface=interface,
+                                                                        channel=channel)
         network = canopen.Network(bus)
         network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         network.connect()

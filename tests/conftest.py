@@ -43,6 +43,7 @@ TIERS = {
     # wire: the drivers and the stand-in over real ptys, CAN buses and processes
     "test_bridge_budget.py": "wire",
     "test_drive_contract.py": "wire",
+    "test_eds.py": "wire",
     "test_watchdog_kill.py": "wire",
     "test_wire_bridge.py": "wire",
     "test_wire_cia402.py": "wire",
