@@ -411,10 +411,11 @@ class Cia402Drive:
             if abs(qd) > self.qd_max and self.state != FAULT:
                 emcy.append(EMCY_OVER_SPEED)
             self._inject(t)
-            # SYNC is watched only where it drives the torque: NMT operational, operation
-            # enabled (a disabled or pre-operational node owes no SYNC-lost EMCY).
+            # SYNC is watched only where it drives the torque, so a disabled or
+            # pre-operational node owes no SYNC-lost EMCY: in operation enabled, from the
+            # first SYNC taken in NMT operational since the last NMT command.
             if (self.last_sync_t is not None and EMCY_SYNC not in self._comm_lost
-                    and self.state == ENABLED and self._operational()
+                    and self.state == ENABLED
                     and t - self.last_sync_t > self.sync_timeout_ms / 1000):
                 self._communication_lost(EMCY_SYNC)
             ms = self.heartbeat_consumer & 0xFFFF

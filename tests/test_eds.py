@@ -6,6 +6,7 @@ torque on canopen's periodic PDOs, quick stop, NMT stopped and the NMT resets.""
 import dataclasses
 import time
 
+import can
 import canopen
 import pytest
 from canopen.profiles.p402 import BaseNode402
@@ -166,7 +167,7 @@ def test_a_stopped_node_answers_nmt_and_heartbeat_only(client):
     node.nmt.state = "STOPPED"
     assert heartbeat(node) == "STOPPED"  # its heartbeat goes on
     with pytest.raises(canopen.SdoCommunicationError):  # no SDO answer: a timeout
-        node.sdo["Statusword"].raw
+        node.sdo.upload(0x6041, 0)
     drive.warn(EMCY_WARNING)
     time.sleep(0.2)
     assert not node.emcy.log  # nor any EMCY
@@ -202,3 +203,17 @@ def test_reset_communication_restores_0x1000_to_0x1fff_and_reset_node_everything
                  "Max torque", "Torque slope", "SYNC timeout", "Abort connection option code"):
         assert node.sdo[name].raw == od[name].default, name
     assert node.sdo["Statusword"].raw & 0x4F == 0x40  # switch on disabled
+
+
+def test_python_can_remotes_own_periodic_task_cannot_be_updated(server):
+    # The bug drivers.cia402.RemoteBus works around (docs/wire.md): should a release of
+    # python-can-remote fix it, this fails, and the workaround and its docs can go.
+    bus = can.Bus(interface="remote", channel=server.connection()["can"]["channel"])
+    network = canopen.Network(bus)
+    network.connect()
+    try:
+        task = network.send_periodic(0x201, b"\x00\x00\x00\x00", CYCLE_S)
+        with pytest.raises(TypeError):
+            task.update(b"\x06\x00\x00\x00")
+    finally:
+        network.disconnect()

@@ -346,3 +346,66 @@ def test_every_drive_fault_sends_its_emcy_code_and_the_host_keeps_it(cia402_pair
     assert state_of(fb.statusword) == "fault" and chain.alarms(4) == ["0x8400"]
     chain.clear_alarms(4)
     assert wait_for(lambda: chain.feedback[4].emcy_code == 0)
+
+
+# -- the statusword and the SYNC watch where CANopen tools look (CiA 301 / 402) --------------
+FOLLOWS_TARGET, WARNING = 1 << 12, 1 << 7
+
+
+def test_statusword_bit_12_in_cyclic_torque_mode_while_operation_is_enabled(cia402_pair):
+    s, chain = cia402_pair
+    chain.configure_torque_mode(1)  # mode 10
+    assert not chain.sync()[1].statusword & FOLLOWS_TARGET  # switch on disabled
+    chain.servo(1, True)
+    fb = chain.sync()[1]
+    assert fb.statusword & FOLLOWS_TARGET and state_of(fb.statusword) == "operation enabled"
+    assert chain.read(1, "statusword") & FOLLOWS_TARGET  # the same by SDO
+    chain.mode = 4
+    chain.configure_torque_mode(2)
+    chain.servo(2, True)
+    fb = chain.sync()[2]  # profile torque: bit 12 is not "follows the target" there
+    assert state_of(fb.statusword) == "operation enabled" and not fb.statusword & FOLLOWS_TARGET
+    chain.servo(1, False)
+    assert not chain.sync()[1].statusword & FOLLOWS_TARGET
+
+
+def test_statusword_bit_7_while_a_warning_is_latched(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 2, 0.5, ticks=5)
+    assert not chain.feedback[2].statusword & WARNING
+    s.drive(0, 1).warn(0x4310)
+    fb = chain.sync()[2]
+    assert fb.statusword & WARNING and state_of(fb.statusword) == "operation enabled"
+    tick(s, chain, 5)
+    assert chain.feedback[2].statusword & WARNING  # latched, not a pulse
+    chain.clear_alarms(2)
+    assert not chain.read(2, "statusword") & WARNING
+    s.drive(0, 1).fault(EMCY_EXTERNAL)  # a fault is no warning: bit 3, not bit 7
+    sw = chain.read(2, "statusword")
+    assert state_of(sw) == "fault" and not sw & WARNING
+
+
+def test_a_lost_sync_with_no_reaction_is_a_warning(cia402_pair):
+    s, chain = cia402_pair
+    enabled_and_moving(s, chain, 1, 0.0, ticks=5)
+    chain.write(1, "abort_option", 0)
+    tick(s, n=150)  # no SYNC for 150 ms: past 0x2100's 100 ms
+    assert wait_for(lambda: any(e.code == EMCY_SYNC for e in chain.nodes[1].emcy.log))
+    sw = chain.read(1, "statusword")
+    assert state_of(sw) == "operation enabled" and sw & WARNING
+
+
+def test_no_sync_lost_emcy_from_a_node_disabled_or_pre_operational(cia402_pair):
+    s, chain = cia402_pair
+    for node in (1, 2, 3):
+        enabled_and_moving(s, chain, node, 0.0, ticks=5)
+    chain.servo(1, False)  # node 1 disabled (switch on disabled)
+    chain.nodes[2].nmt.send_command(0x80)  # node 2 NMT pre-operational, still enabled
+    assert wait_for(lambda: s.drive(0, 1).node.nmt.state == "PRE-OPERATIONAL")
+    tick(s, n=300)  # no SYNC for 300 ms; node 3, enabled and operational, must see it
+    assert wait_for(lambda: any(e.code == EMCY_SYNC for e in chain.nodes[3].emcy.log))
+    assert s.drive(1, 0).state != ENABLED  # its quick stop (0x6007 = 3)
+    for node, (arm, joint) in ((1, (0, 0)), (2, (0, 1))):
+        assert not [e for e in chain.nodes[node].emcy.log if e.code == EMCY_SYNC], node
+        assert not [e for e in s.drive(arm, joint).events if e["event"] == "can_sync_lost"]
+    assert s.drive(0, 1).state == ENABLED  # pre-operational does not touch the 402 state
