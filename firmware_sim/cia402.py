@@ -4,8 +4,10 @@ CANopen services (CiA 301) come from the `canopen` library's LocalNode (SDO serv
 slave, heartbeat producer, EMCY producer); the drive profile (CiA 402) is here: the
 controlword / statusword state machine, modes 4 (profile torque) and 10 (cyclic synchronous
 torque), quick stop after 0x605A, fixed PDOs exchanged on SYNC, EMCY on every fault and
-lost connection, and the communication watchdogs. The object dictionary is in
-`build_dictionary` and docs/wire.md. What happens on the drive (faults, lost SYNC, the end
+lost connection, the communication watchdogs, and the NMT states and resets where CiA 301
+asks more than LocalNode does (no SDO or EMCY in stopped; power-on values on reset). The
+object dictionary is in `firmware_sim/cia402_od.py` (and its EDS files) and docs/wire.md.
+What happens on the drive (faults, lost SYNC, the end
 of a quick stop) is also kept, in plant time, in `events` for the stand-in process to report.
 
 Torque units on the bus are per mille of the motor's rated torque 0x6076, which the stand-in
