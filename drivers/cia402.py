@@ -1,9 +1,10 @@
 """Host driver of CiA-402 drives on CAN (python-can + canopen): set-up by SDO, torque by PDO.
 
-Any python-can bus carries it: `virtual` within one process, `remote` (python-can-remote) to
-the stand-in process, `socketcan` on a rig. Set-up (`configure_torque_mode`, `servo`,
-`alarms`, `clear_alarms`) uses SDO, an SDO round trip (~0.2 ms to the stand-in, more on a
-loaded bus) being fine there and too slow for the tick. Every tick `sync` sends each drive's
+Any python-can bus carries it: `virtual` within one process, `remote` (python-can-remote,
+through `RemoteBus`, whose periodic tasks work) to the stand-in process, `socketcan` on a
+rig. Set-up (`configure_torque_mode`, `servo`, `alarms`, `clear_alarms`) uses SDO, an SDO
+round trip (~0.2 ms to the stand-in, more on a loaded bus) being fine there and too slow for
+the tick. Every tick `sync` sends each drive's
 RPDO (controlword, target torque), then SYNC, and waits up to `pdo_timeout_s` for every
 drive's TPDO (statusword, torque actual, position actual). The host's own heartbeat goes out
 from a thread; the drives quick-stop by themselves if it, or SYNC, stops. Each drive's EMCY
