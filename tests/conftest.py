@@ -45,6 +45,7 @@ TIERS = {
     # wire: the drivers and the stand-in over real ptys, CAN buses and processes
     "test_bridge_budget.py": "wire",
     "test_drive_contract.py": "wire",
+    "test_eds.py": "wire",
     "test_watchdog_kill.py": "wire",
     "test_wire_bridge.py": "wire",
     "test_wire_cia402.py": "wire",
@@ -76,6 +77,7 @@ TIERS = {
     "test_run_examples.py": "cli",
     "test_run_feedback.py": "cli",
     "test_run_free.py": "cli",
+    "test_run_can.py": "cli",
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
     "test_service_stream.py": "cli",
