@@ -12,6 +12,7 @@ COMMANDS = {
     "schema": ("hil.tools.schema", "the setup file's JSON Schema (--markdown: its key table)"),
     "clean": ("hil.tools.clean", "remove shared memory left by runs whose processes all died"),
     "bench": ("hil.tools.bench", "benchmarks of the loop against the machine's floor (cyclictest)"),
+    "sweep": ("hil.sweep.cli", "batch sweeps of lockstep runs on Dask (local or a cluster)"),
 }
 
 
