@@ -1,0 +1,225 @@
+"""`hil sweep` as a user runs it, on real Dask clusters: the same small sweep on a local cluster
+of two workers and on a `dask scheduler` with two `dask worker` processes on 127.0.0.1 gives the
+same table (lockstep is deterministic for a seed) apart from the timing columns; a worker killed
+mid-sweep leaves no point undone; an interrupted sweep keeps its rows and the next call runs
+only the missing points; a bad axis path or value is refused before anything runs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pyarrow.parquet as pq
+import pytest
+from distributed import Client
+from test_run_cli import ROOT, env
+
+from hil.sweep.point import TIMING_COLUMNS
+
+pytestmark = pytest.mark.timeout(600)
+
+BASE = ROOT / "examples" / "thesis" / "fig5-47-a-full-gain-no-predictor.toml"
+
+
+def spec_text(gains, filters, duration_s=0.3, extra="") -> str:
+    """A spec over the observer's share and cut-off of a short run of the fig. 5-47 setup."""
+    return f"""
+base = "{BASE}"
+duration_s = {duration_s}
+metrics = ["path_deviation_m", "final_error_m", "saturated_ticks", "left.peak_speed_mps"]
+
+[[axes]]
+path = "observer.gain"
+values = {json.dumps(gains)}
+
+[[axes]]
+path = "observer.filter_hz"
+values = {json.dumps(filters)}
+
+[claim]
+path_deviation_max_m = 0.01
+{extra}"""
+
+
+def write_spec(tmp_path, name, text):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def sweep_cmd(spec, out, *args):
+    return [sys.executable, "-m", "hil", "sweep", str(spec), "--out", str(out), "--json",
+            *map(str, args)]
+
+
+def hil_sweep(spec, out, *args, timeout=400) -> tuple[int, dict | None, str]:
+    done = subprocess.run(sweep_cmd(spec, out, *args), capture_output=True, text=True,
+                          env=env(), cwd=ROOT, timeout=timeout)
+    line = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else None
+    return done.returncode, None if line is None else json.loads(line), done.stderr
+
+
+def table(out) -> list[dict]:
+    """The results' rows sorted by point key, without the timing columns."""
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    return sorted(({k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows),
+                  key=lambda r: r["key"])
+
+
+def journal_keys(out) -> list[str]:
+    path = out / "points.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line)["key"] for line in path.read_text().splitlines() if line]
+
+
+def start(args, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "dask", *args], env=env(), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            process_group=0, **kw)
+
+
+def stop(proc: subprocess.Popen):
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+
+
+def wait_workers(address: str, n: int, timeout: float = 240) -> list[str]:
+    with Client(address, timeout="30s") as client:
+        client.wait_for_workers(n, timeout=timeout)
+        return sorted(client.scheduler_info(n_workers=-1)["workers"])
+
+
+def start_worker(scheduler_file) -> subprocess.Popen:
+    return start(["worker", "--scheduler-file", str(scheduler_file), "--nthreads", "1",
+                  "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard"])
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A `dask scheduler` and two `dask worker` processes on 127.0.0.1 (free ports): the
+    scheduler's address and its scheduler file; every process of it killed at the end."""
+    d = tmp_path_factory.mktemp("cluster")
+    scheduler_file = d / "scheduler.json"
+    procs = [start(["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                    "--scheduler-file", str(scheduler_file)])]
+    try:
+        end = time.monotonic() + 120
+        while not scheduler_file.exists() or not scheduler_file.read_text().strip():
+            assert procs[0].poll() is None, "dask scheduler exited"
+            assert time.monotonic() < end, "no scheduler file"
+            time.sleep(0.1)
+        address = json.loads(scheduler_file.read_text())["address"]
+        procs += [start_worker(scheduler_file) for _ in range(2)]
+        wait_workers(address, 2)
+        yield address, scheduler_file
+    finally:
+        for p in procs:
+            stop(p)
+
+
+def test_bad_axis_path_and_value_refused_before_anything_runs(tmp_path):
+    out = tmp_path / "out"
+    bad_path = write_spec(tmp_path, "path", spec_text([1.0], [20.0]).replace(
+        'path = "observer.filter_hz"', 'path = "observer.filter_hzz"'))
+    code, _, err = hil_sweep(bad_path, out)
+    assert code == 2, err
+    assert "observer.filter_hzz: unknown key" in err, err
+    assert not out.exists()
+    # 1.5 of the share and the 600 Hz cut-off (Nyquist 500 Hz at 1 ms) are refused by the
+    # setup models, each named by its path with the point it is in.
+    bad_value = write_spec(tmp_path, "value", spec_text([0.5, 1.5], [20.0, 600.0]))
+    code, _, err = hil_sweep(bad_value, out)
+    assert code == 2, err
+    assert "observer.gain: must be in [0, 1], got 1.5" in err, err
+    assert "observer.filter_hz: cut-off 600.0 Hz must be below the Nyquist frequency" in err
+    assert "observer.gain = 0.5, observer.filter_hz = 600" in err, err
+    assert "workers" not in err and not out.exists()
+    # A matrix entry of a gain the base gives as a number: the isotropic gain, its mirror set.
+    matrix = write_spec(tmp_path, "matrix", spec_text([1.0], [20.0]).replace(
+        'path = "observer.gain"\nvalues = [1.0]', 'path = "controller.M_xy"\nvalues = [2.0]'))
+    code, _, err = hil_sweep(matrix, out)
+    assert code == 2, err
+    assert "controller.M: " in err and "symmetric positive definite" in err, err
+
+
+def test_local_cluster_and_dask_scheduler_give_the_same_table(tmp_path, cluster):
+    spec = write_spec(tmp_path, "same", spec_text([0.5, 1.0], [10.0, 40.0]))
+    code, local, err = hil_sweep(spec, tmp_path / "local", "--workers", 2)
+    assert code == 0, err
+    assert local["run"] == 4 and local["rows"] == 4, local
+    code, remote, err = hil_sweep(spec, tmp_path / "remote", "--scheduler", cluster[0])
+    assert code == 0, err
+    assert remote["run"] == 4, remote
+    a, b = table(tmp_path / "local"), table(tmp_path / "remote")
+    assert a == b
+    assert [r["state"] for r in a] == ["done"] * 4
+    assert {(r["observer.gain"], r["observer.filter_hz"]) for r in a} == {
+        (0.5, 10.0), (0.5, 40.0), (1.0, 10.0), (1.0, 40.0)}
+    assert len({r["path_deviation_m"] for r in a}) == 4  # the axes reach the runs
+    assert all(r["claim_passed"] == (r["path_deviation_m"] <= 0.01) for r in a)
+    timing = pq.read_table(tmp_path / "local" / "results.parquet").to_pylist()
+    assert all(r["time_run_s"] > 0 and r["time_task_s"] >= r["time_run_s"] for r in timing)
+
+
+def test_interrupted_sweep_resumes_with_the_missing_points(tmp_path, cluster):
+    spec = write_spec(tmp_path, "resume", spec_text([0.25, 0.5, 0.75, 1.0],
+                                                    [10.0, 20.0, 40.0], duration_s=0.5))
+    out = tmp_path / "out"
+    proc = subprocess.Popen(sweep_cmd(spec, out, "--scheduler", cluster[0]),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env(), cwd=ROOT, process_group=0)
+    try:
+        end = time.monotonic() + 300
+        while len(journal_keys(out)) < 2:
+            assert proc.poll() is None, proc.communicate()[1]
+            assert time.monotonic() < end, "no two points written"
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    first = journal_keys(out)
+    assert len(first) == len(set(first)) and 2 <= len(first) < 12, first
+    code, second, err = hil_sweep(spec, out, "--scheduler", cluster[0])
+    assert code == 0, err
+    assert second["skipped"] == len(first) and second["run"] == 12 - len(first), second
+    keys = journal_keys(out)
+    assert len(keys) == len(set(keys)) == 12
+    assert len(table(out)) == 12
+
+
+def test_a_worker_killed_mid_sweep_leaves_every_point_done(tmp_path, cluster):
+    address, scheduler_file = cluster
+    before = wait_workers(address, 2)
+    doomed = start_worker(scheduler_file)
+    try:
+        wait_workers(address, 3)
+        spec = write_spec(tmp_path, "kill", spec_text([0.5, 1.0], [10.0, 20.0, 40.0],
+                                                      duration_s=0.5))
+        out = tmp_path / "out"
+        proc = subprocess.Popen(sweep_cmd(spec, out, "--scheduler", address),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=env(), cwd=ROOT)
+        end = time.monotonic() + 300
+        while not journal_keys(out):
+            assert proc.poll() is None, proc.communicate()[1]
+            assert time.monotonic() < end
+            time.sleep(0.02)
+        assert doomed.poll() is None
+        stop(doomed)  # the nanny and its worker: gone mid-task
+        stdout, err = proc.communicate(timeout=300)
+    finally:
+        stop(doomed)
+    assert proc.returncode == 0, err
+    result = json.loads(stdout.strip().splitlines()[-1])
+    assert result["rows"] == 6 and result["failed"] == 0, result
+    rows = table(out)
+    assert [r["state"] for r in rows] == ["done"] * 6
+    assert len(journal_keys(out)) == 6
+    assert wait_workers(address, 2) == before
