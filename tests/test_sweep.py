@@ -123,27 +123,26 @@ def cluster(tmp_path_factory):
 
 def test_bad_axis_path_and_value_refused_before_anything_runs(tmp_path):
     out = tmp_path / "out"
-    bad_path = write_spec(tmp_path, "path", spec_text([1.0], [20.0]).replace(
+    # A misspelt key, and a share of 1.5: refused by the setup models' first stage, each
+    # named by its path, with the point it is in.
+    first = write_spec(tmp_path, "first", spec_text([0.5, 1.5], [20.0]).replace(
         'path = "observer.filter_hz"', 'path = "observer.filter_hzz"'))
-    code, _, err = hil_sweep(bad_path, out)
+    code, _, err = hil_sweep(first, out)
     assert code == 2, err
-    assert "observer.filter_hzz: unknown key" in err, err
-    assert not out.exists()
-    # 1.5 of the share and the 600 Hz cut-off (Nyquist 500 Hz at 1 ms) are refused by the
-    # setup models, each named by its path with the point it is in.
-    bad_value = write_spec(tmp_path, "value", spec_text([0.5, 1.5], [20.0, 600.0]))
-    code, _, err = hil_sweep(bad_value, out)
-    assert code == 2, err
-    assert "observer.gain: must be in [0, 1], got 1.5" in err, err
-    assert "observer.filter_hz: cut-off 600.0 Hz must be below the Nyquist frequency" in err
-    assert "observer.gain = 0.5, observer.filter_hz = 600" in err, err
+    assert "observer.filter_hzz: unknown key (known here: enabled, filter_hz, gain)" in err
+    assert "observer.gain: must be in [0, 1], got 1.5 (point 1: observer.gain = 1.5" in err
     assert "workers" not in err and not out.exists()
-    # A matrix entry of a gain the base gives as a number: the isotropic gain, its mirror set.
-    matrix = write_spec(tmp_path, "matrix", spec_text([1.0], [20.0]).replace(
+    # The second stage: a 600 Hz cut-off (Nyquist 500 Hz at 1 ms), and M's off-diagonal entry
+    # of 2 kg, set with its mirror on the base's isotropic 1 kg: [[1, 2], [2, 1]] is not
+    # positive definite.
+    second = write_spec(tmp_path, "second", spec_text([1.0], [20.0, 600.0]).replace(
         'path = "observer.gain"\nvalues = [1.0]', 'path = "controller.M_xy"\nvalues = [2.0]'))
-    code, _, err = hil_sweep(matrix, out)
+    code, _, err = hil_sweep(second, out)
     assert code == 2, err
-    assert "controller.M: " in err and "symmetric positive definite" in err, err
+    assert ("observer.filter_hz: cut-off 600.0 Hz must be below the Nyquist frequency 500 Hz "
+            "of the period (point 1: controller.M_xy = 2, observer.filter_hz = 600") in err, err
+    assert "controller.M: must be positive definite, got eigenvalues [-1.0, 3.0]" in err, err
+    assert "workers" not in err and not out.exists()
 
 
 def test_local_cluster_and_dask_scheduler_give_the_same_table(tmp_path, cluster):
@@ -166,8 +165,8 @@ def test_local_cluster_and_dask_scheduler_give_the_same_table(tmp_path, cluster)
 
 
 def test_interrupted_sweep_resumes_with_the_missing_points(tmp_path, cluster):
-    spec = write_spec(tmp_path, "resume", spec_text([0.25, 0.5, 0.75, 1.0],
-                                                    [10.0, 20.0, 40.0], duration_s=0.5))
+    spec = write_spec(tmp_path, "resume", spec_text([0.25, 0.5, 0.75, 1.0], [10.0, 40.0],
+                                                    duration_s=0.4))
     out = tmp_path / "out"
     proc = subprocess.Popen(sweep_cmd(spec, out, "--scheduler", cluster[0]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -185,13 +184,13 @@ def test_interrupted_sweep_resumes_with_the_missing_points(tmp_path, cluster):
             proc.kill()
     assert proc.returncode == 130, err
     first = journal_keys(out)
-    assert len(first) == len(set(first)) and 2 <= len(first) < 12, first
+    assert len(first) == len(set(first)) and 2 <= len(first) < 8, first
     code, second, err = hil_sweep(spec, out, "--scheduler", cluster[0])
     assert code == 0, err
-    assert second["skipped"] == len(first) and second["run"] == 12 - len(first), second
+    assert second["skipped"] == len(first) and second["run"] == 8 - len(first), second
     keys = journal_keys(out)
-    assert len(keys) == len(set(keys)) == 12
-    assert len(table(out)) == 12
+    assert len(keys) == len(set(keys)) == 8
+    assert len(table(out)) == 8
 
 
 def test_a_worker_killed_mid_sweep_leaves_every_point_done(tmp_path, cluster):

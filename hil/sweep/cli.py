@@ -18,6 +18,7 @@ from distributed.security import Security
 
 from hil.errors import SetupInvalid
 from hil.sweep.engine import WorkersRefused, check_workers, dashboard_of, open_client, run_tasks
+from hil.sweep.point import make_task
 from hil.sweep.progress import Progress
 from hil.sweep.results import Results
 from hil.sweep.spec import load_spec
@@ -67,7 +68,9 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else Path("sweeps") / spec.name
     results = Results(out)
     results.write_spec({"spec": str(Path(args.spec).resolve()), "name": spec.name,
-                        "axes": spec.axes, "seeds": spec.seeds, "metrics": spec.metrics,
+                        "axes": spec.axes, "grid_axes": [a for a, _ in spec.grid],
+                        "sampled_axes": list(spec.sampled[0]), "seeds": spec.seeds,
+                        "metrics": spec.metrics,
                         "claim": spec.claim, "duration_s": spec.duration_s,
                         "version": version, "points": len(points)})
     columns = [*ROW_COLUMNS, *spec.metrics,
@@ -78,9 +81,7 @@ def main(argv=None) -> int:
         if key in results.done or key in seen:
             continue
         seen.add(key)
-        todo.append({"key": key, "setup": p.setup, "duration_s": spec.duration_s,
-                     "metrics": spec.metrics, "claim": spec.claim, "traces": spec.traces,
-                     "version": version})
+        todo.append(make_task(spec, p, key, version))
     skipped = len(points) - len(todo)
     print(f"hil sweep: {spec.name}: {len(points)} points ({len(spec.axes)} axes, "
           f"{len(spec.seeds)} seeds), {skipped} done before, {len(todo)} to run; "
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
             with ExitStack() as stack:
                 client = open_client(stack, args.workers, args.scheduler, security)
                 n = check_workers(client, version)
-                link = dashboard_of(client)
+                link = dashboard_of(client, args.scheduler is None)
                 print(f"hil sweep: {n} workers" + (f", dashboard {link}" if link else ""),
                       file=sys.stderr)
                 progress.start()

@@ -44,17 +44,21 @@ def open_client(stack: ExitStack, workers: int | None, scheduler: str | None,
     at `scheduler`."""
     if scheduler is not None:
         return stack.enter_context(Client(scheduler, security=security, timeout="30s"))
-    dashboard = ":0" if importlib.util.find_spec("bokeh") else None
+    # The scheduler's HTTP server runs in any case (health, metrics; the dashboard with
+    # bokeh): on a free port, so that two sweeps on one machine do not meet.
     cluster = stack.enter_context(LocalCluster(
         n_workers=workers or default_workers(), threads_per_worker=1, processes=True,
-        host="127.0.0.1", dashboard_address=dashboard, env=dict(WORKER_ENV),
+        host="127.0.0.1", dashboard_address=":0", env=dict(WORKER_ENV),
         silence_logs=logging.ERROR))
     return stack.enter_context(Client(cluster))
 
 
-def dashboard_of(client: Client) -> str | None:
-    """The Dask dashboard's address, None when the scheduler serves none (it needs bokeh)."""
+def dashboard_of(client: Client, local: bool) -> str | None:
+    """The Dask dashboard's address: None when the scheduler serves no HTTP, or when it is
+    this machine's and bokeh (which draws the dashboard) is not installed."""
     if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
+        return None
+    if local and importlib.util.find_spec("bokeh") is None:
         return None
     return client.dashboard_link
 

@@ -56,10 +56,10 @@ def _label(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def plot_axis(rows, axes, metric, x, threshold, title):
-    """The metric against axis x: per value of the other axes a line of the seeds' mean
-    with the band of their spread."""
-    others = [a for a in axes if a != x]
+def plot_axis(rows, grid_axes, metric, x, threshold, title):
+    """The metric against axis x: per value of the other grid axes a line of the seeds' mean
+    (and of the samples' at one x) with the band of their spread."""
+    others = [a for a in grid_axes if a != x]
     groups = defaultdict(lambda: defaultdict(list))
     for r in rows:
         groups[tuple(r[a] for a in others)][r[x]].append(_number(r[metric]))
@@ -167,7 +167,7 @@ def main(argv=None) -> int:
     threshold = claim_threshold(spec, args.metric)
     title = f"{spec['name']}: {args.metric} ({len(rows)} points, {len(spec['seeds'])} seeds)"
     fig = (plot_map(rows, args.metric, args.x, args.y, threshold, title) if args.y
-           else plot_axis(rows, axes, args.metric, args.x, threshold, title))
+           else plot_axis(rows, spec.get("grid_axes", axes), args.metric, args.x, threshold, title))
     stem = Path(args.out) if args.out else Path(args.dir) / "-".join(
         ["plot", args.metric, args.x] + ([args.y] if args.y else []))
     fig.tight_layout()

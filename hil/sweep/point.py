@@ -26,6 +26,14 @@ class VersionMismatch(RuntimeError):
     """A worker whose project version or commit is not the sweep's."""
 
 
+def make_task(spec, point, key: str, version: dict) -> dict:
+    """The task of `point` of the sweep `spec` (hil.sweep.spec), keyed `key`, for workers on
+    `version`."""
+    return {"key": key, "setup": point.setup, "duration_s": spec.duration_s,
+            "metrics": spec.metrics, "claim": spec.claim, "traces": spec.traces,
+            "version": version}
+
+
 def run_point(task: dict) -> dict:
     """Run one point; `task`: key, setup (plain data), duration_s, metrics, claim, traces
     (names of RunResult.traces to return), version (the sweep's software version). The row:
