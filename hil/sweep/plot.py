@@ -56,9 +56,10 @@ def _label(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def plot_axis(rows, grid_axes, metric, x, threshold, title):
+def plot_axis(rows, grid_axes, metric, x, threshold, title, sampled=False):
     """The metric against axis x: per value of the other grid axes a line of the seeds' mean
-    (and of the samples' at one x) with the band of their spread."""
+    with the band of their spread; the points alone, unjoined, for a sampled axis x (its
+    neighbours differ in the other sampled axes too)."""
     others = [a for a in grid_axes if a != x]
     groups = defaultdict(lambda: defaultdict(list))
     for r in rows:
@@ -71,7 +72,7 @@ def plot_axis(rows, grid_axes, metric, x, threshold, title):
         vals = [np.array(by_x[v]) for v in xs]
         mean = np.array([np.nanmean(v) if np.isfinite(v).any() else np.nan for v in vals])
         label = ", ".join(f"{a} = {_label(v)}" for a, v in zip(others, other, strict=True))
-        line, = ax.plot(pos, mean, "o-", label=label or None)
+        line, = ax.plot(pos, mean, "o" if sampled else "o-", label=label or None)
         if max(len(v) for v in vals) > 1:
             lo = [np.nanmin(v) if np.isfinite(v).any() else np.nan for v in vals]
             hi = [np.nanmax(v) if np.isfinite(v).any() else np.nan for v in vals]
@@ -113,9 +114,10 @@ def plot_map(rows, metric, x, y, threshold, title):
                 v = grid[j, i]
                 fails = threshold is not None and np.isfinite(v) and not (
                     v <= threshold[0] if threshold[1] == "max" else v >= threshold[0])
+                light = np.isfinite(v) and image.norm(v) > 0.6  # viridis is yellow up there
                 ax.text(i, j, "fault" if not np.isfinite(v) else
                         f"{v:.3g}" + (" ✗" if fails else ""), ha="center", va="center",
-                        color="white", fontsize="small")
+                        color="black" if light else "white", fontsize="small")
         if threshold is not None and min(grid.shape) > 1 and np.isfinite(grid).all():
             ax.contour(grid, levels=[threshold[0]], colors="red", linestyles="--")
     else:
@@ -130,7 +132,7 @@ def plot_map(rows, metric, x, y, threshold, title):
     bar.set_label(metric)
     if threshold is not None:
         bar.ax.axhline(threshold[0], color="red", ls="--")
-        title += f"; claim {threshold[1]} {threshold[0]:g} (✗: not met)"
+        title += f"\nclaim: {threshold[1]} {threshold[0]:g} (✗: not met)"
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     ax.set_title(title, fontsize="medium")
@@ -167,7 +169,8 @@ def main(argv=None) -> int:
     threshold = claim_threshold(spec, args.metric)
     title = f"{spec['name']}: {args.metric} ({len(rows)} points, {len(spec['seeds'])} seeds)"
     fig = (plot_map(rows, args.metric, args.x, args.y, threshold, title) if args.y
-           else plot_axis(rows, spec.get("grid_axes", axes), args.metric, args.x, threshold, title))
+           else plot_axis(rows, spec["grid_axes"], args.metric, args.x, threshold, title,
+                          args.x in spec["sampled_axes"]))
     stem = Path(args.out) if args.out else Path(args.dir) / "-".join(
         ["plot", args.metric, args.x] + ([args.y] if args.y else []))
     fig.tight_layout()
