@@ -5,6 +5,7 @@ mid-sweep leaves no point undone; an interrupted sweep keeps its rows and the ne
 only the missing points; a bad axis path or value is refused before anything runs."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,6 +18,7 @@ from distributed import Client
 from test_run_cli import ROOT, env
 
 from hil.sweep.point import TIMING_COLUMNS
+from hil.sweep.spec import load_spec
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -119,6 +121,55 @@ def cluster(tmp_path_factory):
     finally:
         for p in procs:
             stop(p)
+
+
+def test_latin_hypercube_puts_one_sample_in_each_stratum_of_every_axis(tmp_path):
+    def samples(seed):
+        spec = load_spec(write_spec(tmp_path, f"lhs{seed}", f"""
+base = "{BASE}"
+[sample]
+method = "lhs"
+n = 5
+seed = {seed}
+[[axes]]
+path = "observer.filter_hz"
+between = [5.0, 80.0]
+scale = "log"
+[[axes]]
+path = "observer.gain"
+between = [0.5, 1.0]
+"""))
+        return [(p.values["observer.filter_hz"], p.values["observer.gain"])
+                for p in spec.points()]
+
+    got = samples(3)
+    assert len(got) == 5
+    # Stratum k of n: [k/n, (k+1)/n) of the axis's range, in log for a log axis.
+    hz = sorted(int(5 * (math.log(f) - math.log(5.0)) / (math.log(80.0) - math.log(5.0)))
+                for f, _ in got)
+    gain = sorted(int(5 * (g - 0.5) / 0.5) for _, g in got)
+    assert hz == gain == [0, 1, 2, 3, 4]
+    assert samples(3) == got and samples(4) != got
+
+
+def test_matrix_entries_set_their_mirror_and_index_paths_one_entry(tmp_path):
+    spec = load_spec(write_spec(tmp_path, "matrix", f"""
+base = "{BASE}"
+[[axes]]
+path = "controller.K_xy"
+values = [10.0]
+[[axes]]
+path = "controller.B_yy"
+values = [20.0]
+[[axes]]
+path = "phases[0].left[1]"
+values = [0.2]
+"""))
+    (point,) = spec.points()
+    c = point.setup["controller"]
+    assert c["K"] == [[64.0, 10.0], [10.0, 64.0]]  # the base's isotropic 64 N/m
+    assert c["B"] == [[16.0, 0.0], [0.0, 20.0]]
+    assert point.setup["phases"][0]["left"] == [-0.12, 0.2]
 
 
 def test_bad_axis_path_and_value_refused_before_anything_runs(tmp_path):
