@@ -25,8 +25,11 @@ pytestmark = pytest.mark.timeout(600)
 BASE = ROOT / "examples" / "thesis" / "fig5-47-a-full-gain-no-predictor.toml"
 
 
-def spec_text(gains, filters, duration_s=0.3, extra="") -> str:
-    """A spec over the observer's share and cut-off of a short run of the fig. 5-47 setup."""
+def spec_text(gains, filters=None, duration_s=0.3, stiffness=None) -> str:
+    """A spec over the observer's share and its cut-off (or the stiffness K) of a short run of
+    the fig. 5-47 setup."""
+    second = ("observer.filter_hz", filters) if stiffness is None else \
+        ("controller.K", stiffness)
     return f"""
 base = "{BASE}"
 duration_s = {duration_s}
@@ -37,12 +40,12 @@ path = "observer.gain"
 values = {json.dumps(gains)}
 
 [[axes]]
-path = "observer.filter_hz"
-values = {json.dumps(filters)}
+path = "{second[0]}"
+values = {json.dumps(second[1])}
 
 [claim]
 path_deviation_max_m = 0.01
-{extra}"""
+"""
 
 
 def write_spec(tmp_path, name, text):
@@ -197,7 +200,8 @@ def test_bad_axis_path_and_value_refused_before_anything_runs(tmp_path):
 
 
 def test_local_cluster_and_dask_scheduler_give_the_same_table(tmp_path, cluster):
-    spec = write_spec(tmp_path, "same", spec_text([0.5, 1.0], [10.0, 40.0]))
+    # K = 200 kN/m drives the left arm into a joint fault: those points are rows too.
+    spec = write_spec(tmp_path, "same", spec_text([0.5, 1.0], stiffness=[64.0, 200000.0]))
     code, local, err = hil_sweep(spec, tmp_path / "local", "--workers", 2)
     assert code == 0, err
     assert local["run"] == 4 and local["rows"] == 4, local
@@ -206,11 +210,16 @@ def test_local_cluster_and_dask_scheduler_give_the_same_table(tmp_path, cluster)
     assert remote["run"] == 4, remote
     a, b = table(tmp_path / "local"), table(tmp_path / "remote")
     assert a == b
-    assert [r["state"] for r in a] == ["done"] * 4
-    assert {(r["observer.gain"], r["observer.filter_hz"]) for r in a} == {
-        (0.5, 10.0), (0.5, 40.0), (1.0, 10.0), (1.0, 40.0)}
+    assert {(r["observer.gain"], r["controller.K"]) for r in a} == {
+        (0.5, 64.0), (0.5, 200000.0), (1.0, 64.0), (1.0, 200000.0)}
+    for r in a:
+        stiff = r["controller.K"] > 64.0
+        assert r["state"] == ("faulted" if stiff else "done"), r
+        assert (r["fault"] in ("joint_limit", "joint_velocity")) == stiff, r
+        assert r["fault_detail"].startswith("left joint") if stiff else r["fault_detail"] is None
     assert len({r["path_deviation_m"] for r in a}) == 4  # the axes reach the runs
     assert all(r["claim_passed"] == (r["path_deviation_m"] <= 0.01) for r in a)
+    assert local["failed"] == remote["failed"] == 2
     timing = pq.read_table(tmp_path / "local" / "results.parquet").to_pylist()
     assert all(r["time_run_s"] > 0 and r["time_task_s"] >= r["time_run_s"] for r in timing)
 

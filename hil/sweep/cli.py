@@ -104,7 +104,8 @@ def main(argv=None) -> int:
                 client = open_client(stack, args.workers, args.scheduler, security)
                 n = check_workers(client, version)
                 link = dashboard_of(client, args.scheduler is None)
-                print(f"hil sweep: {n} workers" + (f", dashboard {link}" if link else ""),
+                print(f"hil sweep: {n} workers" + (f", dashboard {link}" if link else "")
+                      + ("; the points wait for one to join" if n == 0 else ""),
                       file=sys.stderr)
                 progress.start()
                 run_tasks(client, todo, on_row)

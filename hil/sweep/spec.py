@@ -27,6 +27,7 @@ from scipy.stats import qmc
 from hil.errors import FieldError, SetupInvalid
 from hil.experiment.setup import setup_from_dict
 from hil.experiment.setup_model import EXPECT_KEYS, Expect
+from hil.experiment.summary import TRACES
 from hil.sweep.metrics import check_metric, metric_names
 
 ENTRY = re.compile(r"^(?P<stem>.+)_(?P<entry>xx|xy|yx|yy)$")
@@ -223,6 +224,11 @@ def _checked(f: SweepFile, path: Path) -> SweepSpec:
         reason = check_metric(m)
         if reason:
             errors.append(FieldError(f"metrics[{i}]", reason))
+    known = [*TRACES, "t", "phase"]
+    for i, name in enumerate(f.traces):
+        if name not in known:
+            errors.append(FieldError(f"traces[{i}]", f"unknown trace {name!r} (known: "
+                                                     f"{', '.join(known)})"))
     claim = None
     if f.claim is not None:
         claim, reason = _claim(f.claim)
