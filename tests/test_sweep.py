@@ -7,6 +7,7 @@ only the missing points; a bad axis path or value is refused before anything run
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -80,10 +81,13 @@ def journal_keys(out) -> list[str]:
     return [json.loads(line)["key"] for line in path.read_text().splitlines() if line]
 
 
-def start(args, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "dask", *args], env=env(), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            process_group=0, **kw)
+def start(args, root=ROOT) -> subprocess.Popen:
+    """`python -m dask ARGS` importing `hil` from `root` (`-m` puts the working directory
+    first on the path)."""
+    environ = {**os.environ, "PYTHONPATH": str(root)}
+    return subprocess.Popen([sys.executable, "-m", "dask", *args], env=environ,
+                            cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            process_group=0)
 
 
 def stop(proc: subprocess.Popen):
@@ -98,26 +102,32 @@ def wait_workers(address: str, n: int, timeout: float = 240) -> list[str]:
         return sorted(client.scheduler_info(n_workers=-1)["workers"])
 
 
-def start_worker(scheduler_file) -> subprocess.Popen:
+def start_worker(scheduler_file, root=ROOT) -> subprocess.Popen:
     return start(["worker", "--scheduler-file", str(scheduler_file), "--nthreads", "1",
-                  "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard"])
+                  "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard"], root)
+
+
+def start_scheduler(scheduler_file) -> tuple[subprocess.Popen, str]:
+    """A `dask scheduler` on 127.0.0.1 (a free port) and its address."""
+    proc = start(["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                  "--scheduler-file", str(scheduler_file)])
+    end = time.monotonic() + 120
+    while not scheduler_file.exists() or not scheduler_file.read_text().strip():
+        if proc.poll() is not None or time.monotonic() > end:
+            stop(proc)
+            raise AssertionError("dask scheduler wrote no scheduler file")
+        time.sleep(0.1)
+    return proc, json.loads(scheduler_file.read_text())["address"]
 
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """A `dask scheduler` and two `dask worker` processes on 127.0.0.1 (free ports): the
     scheduler's address and its scheduler file; every process of it killed at the end."""
-    d = tmp_path_factory.mktemp("cluster")
-    scheduler_file = d / "scheduler.json"
-    procs = [start(["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                    "--scheduler-file", str(scheduler_file)])]
+    scheduler_file = tmp_path_factory.mktemp("cluster") / "scheduler.json"
+    scheduler, address = start_scheduler(scheduler_file)
+    procs = [scheduler]
     try:
-        end = time.monotonic() + 120
-        while not scheduler_file.exists() or not scheduler_file.read_text().strip():
-            assert procs[0].poll() is None, "dask scheduler exited"
-            assert time.monotonic() < end, "no scheduler file"
-            time.sleep(0.1)
-        address = json.loads(scheduler_file.read_text())["address"]
         procs += [start_worker(scheduler_file) for _ in range(2)]
         wait_workers(address, 2)
         yield address, scheduler_file
@@ -197,6 +207,29 @@ def test_bad_axis_path_and_value_refused_before_anything_runs(tmp_path):
             "of the period (point 1: controller.M_xy = 2, observer.filter_hz = 600") in err, err
     assert "controller.M: must be positive definite, got eigenvalues [-1.0, 3.0]" in err, err
     assert "workers" not in err and not out.exists()
+
+
+def test_a_worker_on_other_software_is_refused_before_anything_runs(tmp_path):
+    # The worker imports `hil` from a copy outside any git checkout: no commit, so another
+    # version than this tree's.
+    shutil.copytree(ROOT / "hil", tmp_path / "copy" / "hil",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    scheduler_file = tmp_path / "scheduler.json"
+    scheduler, address = start_scheduler(scheduler_file)
+    worker = None
+    try:
+        worker = start_worker(scheduler_file, tmp_path / "copy")
+        wait_workers(address, 1)
+        spec = write_spec(tmp_path, "other", spec_text([1.0], [20.0]))
+        code, result, err = hil_sweep(spec, tmp_path / "out", "--scheduler", address)
+    finally:
+        for p in (worker, scheduler):
+            if p is not None:
+                stop(p)
+    assert code == 2, err
+    assert "workers on other software than this sweep" in err, err
+    assert "runs 0.1.0 @ no git" in err, err
+    assert result["run"] == 0 and not journal_keys(tmp_path / "out"), result
 
 
 def test_local_cluster_and_dask_scheduler_give_the_same_table(tmp_path, cluster):

@@ -103,7 +103,7 @@ def main(argv=None) -> int:
             with ExitStack() as stack:
                 client = open_client(stack, args.workers, args.scheduler, security)
                 n = check_workers(client, version)
-                link = dashboard_of(client, args.scheduler is None)
+                link = dashboard_of(client)
                 print(f"hil sweep: {n} workers" + (f", dashboard {link}" if link else "")
                       + ("; the points wait for one to join" if n == 0 else ""),
                       file=sys.stderr)

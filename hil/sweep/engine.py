@@ -9,7 +9,6 @@ when it comes (hil.sweep.results), so an interrupted sweep keeps every finished 
 points of a worker that dies are rerun by Dask on the others; a point whose workers died
 too often (Dask's KilledWorker) is recorded as that point's fault."""
 
-import importlib.util
 import logging
 import os
 from collections.abc import Callable
@@ -53,12 +52,13 @@ def open_client(stack: ExitStack, workers: int | None, scheduler: str | None,
     return stack.enter_context(Client(cluster))
 
 
-def dashboard_of(client: Client, local: bool) -> str | None:
-    """The Dask dashboard's address: None when the scheduler serves no HTTP, or when it is
-    this machine's and bokeh (which draws the dashboard) is not installed."""
+def dashboard_of(client: Client) -> str | None:
+    """The Dask dashboard's address: None when the scheduler serves no HTTP or has no bokeh
+    (which draws the dashboard; without it the HTTP server has only health and metrics)."""
     if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
         return None
-    if local and importlib.util.find_spec("bokeh") is None:
+    scheduler = client.get_versions(packages=["bokeh"])["scheduler"]["packages"]
+    if scheduler.get("bokeh") is None:
         return None
     return client.dashboard_link
 
