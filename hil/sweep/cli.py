@@ -116,16 +116,18 @@ def main(argv=None) -> int:
         print(f"\nhil sweep: interrupted; {ran} points written this call, the next call runs "
               "the rest", file=sys.stderr)
         code = 130
-    except OSError as exc:  # the scheduler cannot be reached
-        print(f"hil sweep: --scheduler {args.scheduler}: {exc}", file=sys.stderr)
+    except OSError as exc:  # the scheduler cannot be reached, a port cannot be had
+        where = f"--scheduler {args.scheduler}" if args.scheduler else "the local cluster"
+        print(f"hil sweep: {where}: {exc}", file=sys.stderr)
         code = 2
     finally:
         results.close()
         n_rows = results.write_tables(points, keys, columns)
     progress.show(final=True)
     wall = time.monotonic() - t0
-    print(f"hil sweep: {n_rows}/{len(points)} points in {out}/results.parquet (.csv): {ran} run "
-          f"now in {wall:.1f} s, {skipped} done before, {failed} failed", file=sys.stderr)
+    where = f"in {out}/results.parquet (.csv)" if n_rows else f"written ({out})"
+    print(f"hil sweep: {n_rows}/{len(points)} points {where}: {ran} run now in {wall:.1f} s, "
+          f"{skipped} done before, {failed} failed", file=sys.stderr)
     if args.json:
         print(json.dumps({"points": len(points), "run": ran, "skipped": skipped,
                           "failed": failed, "rows": n_rows, "wall_s": wall, "out": str(out),
