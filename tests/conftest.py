@@ -81,6 +81,7 @@ TIERS = {
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
     "test_service_stream.py": "cli",
+    "test_sweep.py": "cli",
 }
 
 
