@@ -12,6 +12,8 @@ COMMANDS = {
     "schema": ("hil.tools.schema", "the setup file's JSON Schema (--markdown: its key table)"),
     "clean": ("hil.tools.clean", "remove shared memory left by runs whose processes all died"),
     "bench": ("hil.tools.bench", "benchmarks of the loop against the machine's floor (cyclictest)"),
+    "serve": ("hil.service.serve", "the service: HTTP API for setups, runs and their history"),
+    "token": ("hil.service.token", "make a named bearer token for the service (--viewer)"),
 }
 
 

@@ -1,0 +1,51 @@
+"""The project's error tree (hil.errors) as JSON responses, mapped once here: SetupInvalid 422
+with the `errors` list of {field, reason} that `hil run --json` prints, NotFound 404, Busy 409
+with the holder, IllegalStateMove 409 with the state and the allowed moves, any other
+HilError 400. FastAPI's own refusals of a request (a body or a query that does not fit the
+route's model) become a SetupInvalid in the same words."""
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
+
+from hil.errors import Busy, FieldError, HilError, IllegalStateMove, NotFound, SetupInvalid
+
+STATUS = ((SetupInvalid, 422), (NotFound, 404), (Busy, 409), (IllegalStateMove, 409),
+          (HilError, 400))
+
+
+def status_of(exc: HilError) -> int:
+    return next(code for kind, code in STATUS if isinstance(exc, kind))
+
+
+def request_errors(exc: RequestValidationError) -> SetupInvalid:
+    """FastAPI's validation errors as {field, reason}: the field's path without the part of
+    the request it came from (`body`, `query`, `path`), items as `[i]`."""
+    errors = []
+    for e in exc.errors():
+        loc = list(e.get("loc", ()))
+        where = loc.pop(0) if loc else "request"
+        path = ""
+        for part in loc:
+            path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else part)
+        errors.append(FieldError(path or str(where), e.get("msg", "invalid")))
+    return SetupInvalid(errors or [FieldError("request", "invalid")])
+
+
+def install(app: FastAPI):
+    """The exception handlers of the module's docstring."""
+
+    async def hil_error(_request: Request, exc: HilError):
+        return JSONResponse(exc.to_dict(), status_code=status_of(exc))
+
+    async def invalid_request(_request: Request, exc: RequestValidationError):
+        return JSONResponse(request_errors(exc).to_dict(), status_code=422)
+
+    async def http_error(_request: Request, exc: HTTPException):
+        return JSONResponse({"error": type(exc).__name__, "detail": exc.detail},
+                            status_code=exc.status_code, headers=exc.headers)
+
+    app.add_exception_handler(HilError, hil_error)
+    app.add_exception_handler(RequestValidationError, invalid_request)
+    app.add_exception_handler(HTTPException, http_error)
