@@ -250,7 +250,7 @@ class RunManager:
         run record (`record`, `hil run --json`'s line, parameter-change log included)."""
         row = self.store.run(run_id)
         active = self._live(run_id)
-        if active is not None:
+        if active is not None and not RunState[row["state"].upper()].ended:
             live = active.live()
             if RunState[live["state"].upper()].ended:  # the record follows in a moment
                 live["state"] = RunState.STOPPING.label
