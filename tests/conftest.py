@@ -76,6 +76,7 @@ TIERS = {
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
     "test_service_api.py": "cli",
+    "test_service_restart.py": "cli",
 }
 
 

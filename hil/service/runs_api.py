@@ -6,8 +6,11 @@ import math
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request
+from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from hil.errors import NotFound
+from hil.experiment.rundir import RunDirectory
 from hil.outcome import RunState
 from hil.safety.profiles import PROFILE_NAMES
 from hil.service.runs import RunRequest
@@ -121,6 +124,19 @@ def pin(request: Request, run_id: int) -> dict:
 @router.delete("/runs/{run_id}/pin", summary="unpin")
 def unpin(request: Request, run_id: int) -> dict:
     return _manager(request).pin(run_id, False, _who(request))
+
+
+@router.get("/runs/{run_id}/files/{name}", response_class=FileResponse,
+            summary="one of the run directory's own files (trace.htr, summary.json, ...)")
+def run_file(request: Request, run_id: int, name: str) -> FileResponse:
+    row = _manager(request).store.run(run_id, record=False)
+    own = {p.name: p for p in RunDirectory(row["run_dir"]).own_files()}
+    path = own.get(name)
+    if path is None or not path.is_file():
+        pruned = " (pruned by the disk budget)" if row["trace_pruned"] else ""
+        raise NotFound(f"run {run_id} has no file {name!r}{pruned}; its files: "
+                       f"{', '.join(n for n, p in own.items() if p.is_file())}")
+    return FileResponse(path, filename=name)
 
 
 @router.delete("/runs/{run_id}", status_code=204, summary="remove an ended run and its files")
