@@ -40,6 +40,8 @@ TIERS = {
     "test_standin_dynamics.py": "unit",
     "test_standin_friction.py": "unit",
     "test_standin_sensors.py": "unit",
+    "test_service_security.py": "unit",
+    "test_service_store.py": "unit",
     # wire: the drivers and the stand-in over real ptys, CAN buses and processes
     "test_bridge_budget.py": "wire",
     "test_drive_contract.py": "wire",

@@ -1,0 +1,107 @@
+"""The service's door in process (httpx's ASGI transport into create_app, a real store file):
+hosts and origins, the e-stop's path open and its reset not, reads needing a token when the
+service is bound beyond loopback, viewer tokens, and bodies counted on the bytes that arrive."""
+
+import asyncio
+
+import httpx
+import pytest
+from starlette.applications import Starlette
+from starlette.routing import WebSocketRoute
+from starlette.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from hil.service.app import ServiceConfig, create_app
+from hil.service.security import (
+    Door,
+    TokenBook,
+    default_hosts,
+    digest,
+    host_name,
+    origin_allowed,
+)
+from hil.service.store import Store
+
+TOKEN = "the-service-token"
+AUTH = {"authorization": f"Bearer {TOKEN}"}
+
+
+def _call(app, method, path, host="127.0.0.1", **kwargs) -> httpx.Response:
+    async def go():
+        transport = httpx.ASGITransport(app=app, client=("10.1.2.3", 5555))
+        async with httpx.AsyncClient(transport=transport, base_url=f"http://{host}") as c:
+            return await c.request(method, path, **kwargs)
+    return asyncio.run(go())
+
+
+@pytest.fixture
+def app(tmp_path):
+    return create_app(ServiceConfig(data_dir=tmp_path, token=TOKEN))
+
+
+def test_host_names_and_origins():
+    assert host_name("LocalHost:8000") == "localhost"
+    assert host_name("[::1]:8000") == "[::1]" and host_name("[::1]") == "[::1]"
+    assert host_name("127.0.0.1") == "127.0.0.1"
+    hosts = default_hosts("192.168.1.20")
+    assert set(hosts) == {"localhost", "127.0.0.1", "[::1]", "192.168.1.20"}
+    assert "0.0.0.0" not in default_hosts("0.0.0.0")
+    assert origin_allowed(None, hosts)  # a script, not a page
+    assert origin_allowed("http://localhost:8000", hosts)
+    assert origin_allowed("https://192.168.1.20", hosts)
+    for origin in ("http://evil.example", "null", "file://", "http://localhost.evil.example",
+                   "ftp://localhost"):
+        assert not origin_allowed(origin, hosts), origin
+
+
+def test_the_estop_path_needs_no_token_and_its_reset_does(app):
+    # no route behind it yet: the door lets it through (404), never asks for a token
+    assert _call(app, "POST", "/api/estop").status_code == 404
+    assert _call(app, "POST", "/api/estop/reset").status_code == 401
+    assert _call(app, "GET", "/api/health", host="rebinding.example").status_code == 421
+
+
+def test_beyond_loopback_reads_need_a_token_and_viewers_only_read(tmp_path):
+    app = create_app(ServiceConfig(data_dir=tmp_path, token=TOKEN, host="0.0.0.0"))
+    store = Store(tmp_path)
+    store.add_token("wall", digest("viewer-token"), "viewer")
+    viewer = {"authorization": "Bearer viewer-token"}
+    assert _call(app, "GET", "/api/health").status_code == 200
+    assert _call(app, "GET", "/api/setups").status_code == 401
+    assert _call(app, "GET", "/api/setups", headers={"authorization": "Bearer x"}
+                 ).status_code == 403
+    assert _call(app, "GET", "/api/setups", headers=viewer).status_code == 200
+    assert _call(app, "GET", "/api/runs/1", headers=viewer).status_code == 404
+    assert _call(app, "POST", "/api/runs", headers=viewer, json={"setup": "a"}
+                 ).status_code == 403
+    assert _call(app, "POST", "/api/runs", headers=AUTH, json={"setup": "a"}).status_code == 404
+
+
+def test_bodies_are_counted_on_the_bytes_that_arrive(app):
+    def chunks(n):
+        for _ in range(n):
+            yield b"z" * (256 << 10)
+
+    # no Content-Length: only the count of what arrives can refuse it
+    assert _call(app, "PUT", "/api/setups/a", headers=AUTH, content=chunks(5)
+                 ).status_code == 413
+    got = _call(app, "PUT", "/api/setups/a", headers=AUTH, content=chunks(2))
+    assert got.status_code == 422 and got.json()["errors"][0]["field"] == "body"
+    assert _call(app, "PUT", "/api/setups/a", content=chunks(5)).status_code == 401
+
+
+def test_a_websocket_from_a_foreign_origin_is_refused(tmp_path):
+    async def echo(ws):
+        await ws.accept()
+        await ws.send_text("ok")
+        await ws.close()
+
+    inner = Starlette(routes=[WebSocketRoute("/ws", echo)])
+    door = Door(inner, tokens=TokenBook(TOKEN, Store(tmp_path)),
+                allowed_hosts=default_hosts("127.0.0.1"), loopback=True)
+    client = TestClient(door, base_url="http://localhost")
+    with client.websocket_connect("/ws", headers={"origin": "http://localhost:8000"}) as ws:
+        assert ws.receive_text() == "ok"
+    with pytest.raises(WebSocketDisconnect), client.websocket_connect(
+            "/ws", headers={"origin": "http://evil.example"}) as ws:
+        ws.receive_text()
