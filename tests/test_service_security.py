@@ -78,7 +78,7 @@ def test_beyond_loopback_reads_need_a_token_and_viewers_only_read(tmp_path):
 
 
 def test_bodies_are_counted_on_the_bytes_that_arrive(app):
-    def chunks(n):
+    async def chunks(n):
         for _ in range(n):
             yield b"z" * (256 << 10)
 
