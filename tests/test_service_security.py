@@ -97,8 +97,9 @@ def test_a_websocket_from_a_foreign_origin_is_refused(tmp_path):
         await ws.close()
 
     inner = Starlette(routes=[WebSocketRoute("/ws", echo)])
+    # the test client's WebSockets say `Host: testserver`: as if --allowed-host named it
     door = Door(inner, tokens=TokenBook(TOKEN, Store(tmp_path)),
-                allowed_hosts=default_hosts("127.0.0.1"), loopback=True)
+                allowed_hosts=(*default_hosts("127.0.0.1"), "testserver"), loopback=True)
     client = TestClient(door, base_url="http://localhost")
     with client.websocket_connect("/ws", headers={"origin": "http://localhost:8000"}) as ws:
         assert ws.receive_text() == "ok"
