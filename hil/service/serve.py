@@ -116,8 +116,10 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     data = args.data_dir
     data.mkdir(parents=True, exist_ok=True)
-    logging.getLogger("hil").addHandler(service_log(data))
-    logging.getLogger("hil").setLevel(logging.INFO)
+    log = service_log(data)
+    for name in ("hil", "uvicorn"):
+        logging.getLogger(name).addHandler(log)
+        logging.getLogger(name).setLevel(logging.INFO)
     token = os.environ.get("HIL_TOKEN") or None
     config = ServiceConfig(data_dir=data, token=token or new_token(), host=args.host,
                            port=args.port, rig=args.rig, profile=args.profile,
