@@ -79,6 +79,7 @@ TIERS = {
     "test_run_user_errors.py": "cli",
     "test_service_api.py": "cli",
     "test_service_restart.py": "cli",
+    "test_service_sim.py": "cli",
 }
 
 

@@ -167,8 +167,8 @@ class RunManager:
             if current is not None and not current.ended:
                 state = current.live()["state"]
                 raise Busy(f"run {current.id} goes ({state}): one run at a time on the rig",
-                           holder={"run": current.id, "state": state,
-                                   **self.store.run(current.id, record=False)})
+                           holder={**self.store.run(current.id, record=False),
+                                   "run": current.id, "state": state})
             if self.rig.kind != "lockstep":  # someone else's run on the same rig: refused now
                 claim_connection(self.rig.connection).release()
             profile = request.profile or setup.profile or self.rig.default_profile

@@ -1,0 +1,39 @@
+"""`hil serve --rig sim`: the service owns one `hil sim` process for its lifetime and runs free
+against it under the `vm` profile; a run asking for a looser profile is refused; at the end
+the stand-in process goes with the service."""
+
+from pathlib import Path
+
+import pytest
+from service_process import ROOT, Service, children
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _command(pid: int) -> str:
+    return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+
+
+def test_the_sim_rig_lives_with_the_service_and_runs_go_free_on_it(tmp_path):
+    svc = Service(tmp_path / "data", "--rig", "sim")
+    try:
+        health = svc.http.get("/api/health").json()
+        assert (health["rig"], health["profile"]) == ("sim", "vm")
+        sims = [p for p in children(svc.proc.pid) if " sim " in _command(p)]
+        assert len(sims) == 1
+        http, auth = svc.http, svc.auth
+        assert http.post("/api/setups", params={"name": "jpd"}, headers={
+            **auth, "content-type": "application/toml"},
+            content=(ROOT / "examples" / "joint-pd.toml").read_bytes()).status_code == 201
+        loose = http.post("/api/runs", headers=auth, json={"setup": "jpd", "profile":
+                                                           "lockstep"})
+        assert loose.status_code == 422 and loose.json()["field"] == "profile"
+        got = http.post("/api/runs", headers=auth, json={"setup": "jpd", "duration_s": 1.0})
+        assert got.status_code == 201, got.text
+        run = svc.wait_run(got.json()["id"], ("done", "faulted", "stopped", "invalid"))
+        assert (run["state"], run["mode"], run["profile"]) == ("done", "free", "vm"), run
+        assert run["record"]["ticks"] == 1000
+        assert [p for p in children(svc.proc.pid) if " sim " in _command(p)] == sims
+    finally:
+        left = svc.kill()
+    assert not left, f"outlived the service: {left}"
