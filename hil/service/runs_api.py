@@ -5,9 +5,9 @@ parameter groups, notes, pins, deletion."""
 import math
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, field_validator
 
 from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
@@ -17,6 +17,8 @@ from hil.service.runs import RunRequest
 
 router = APIRouter(prefix="/api", tags=["runs"])
 MAX_DURATION_S = 24 * 3600.0
+MAX_ID = 2**62  # ids, versions and ticks fit SQLite's and the loop's int64 with room
+RunId = Annotated[int, Path(ge=1, le=MAX_ID, description="the run's id")]
 STATES = tuple(s.label for s in RunState)
 
 
@@ -25,7 +27,8 @@ class StartBody(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     setup: str = Field(description="the setup's name")
-    version: int | None = Field(None, ge=1, description="its version; default the latest")
+    version: int | None = Field(None, ge=1, le=MAX_ID,
+                                description="its version; default the latest")
     duration_s: float | None = Field(None, gt=0, le=MAX_DURATION_S,
                                      description="run this many seconds instead of the "
                                                  "setup's duration (s)")
@@ -46,10 +49,11 @@ class ParamsBody(BaseModel):
     """One parameter group: every value at one tick, or ramped over `ramp_ticks`."""
 
     model_config = ConfigDict(extra="forbid")
-    values: dict[str, float] = Field(min_length=1, description="symbol name: new value (SI)")
-    at_tick: int | None = Field(None, ge=0, description="the tick it applies at; default the "
-                                                        "next")
-    ramp_ticks: int = Field(0, ge=0, description="ticks to ramp over (0: a step)")
+    values: dict[str, Annotated[float, AllowInfNan(False)]] = Field(
+        min_length=1, description="symbol name: new value (SI)")
+    at_tick: int | None = Field(None, ge=0, le=MAX_ID, description="the tick it applies at; "
+                                                                   "default the next")
+    ramp_ticks: int = Field(0, ge=0, le=MAX_ID, description="ticks to ramp over (0: a step)")
 
 
 class NotesBody(BaseModel):
@@ -73,8 +77,8 @@ def start_run(request: Request, body: StartBody) -> dict:
 @router.get("/runs", summary="the run history, newest first")
 def list_runs(request: Request,
               limit: Annotated[int, Query(ge=1, le=500)] = 50,
-              cursor: Annotated[int | None, Query(ge=1, description="the `next` of the page "
-                                                               "before")] = None,
+              cursor: Annotated[int | None, Query(
+                  ge=1, le=MAX_ID, description="the `next` of the page before")] = None,
               setup: str | None = None,
               state: Literal[STATES] | None = None,
               since: Annotated[str | None, Query(description="UTC ISO time: created at or "
@@ -86,49 +90,49 @@ def list_runs(request: Request,
 
 
 @router.get("/runs/{run_id}", summary="a run: live state while it goes, its record after")
-def get_run(request: Request, run_id: int) -> dict:
+def get_run(request: Request, run_id: RunId) -> dict:
     return _manager(request).get(run_id)
 
 
 @router.post("/runs/{run_id}/hold", summary="hold the pose (the pose holder)")
-def hold(request: Request, run_id: int) -> dict:
+def hold(request: Request, run_id: RunId) -> dict:
     return _manager(request).move(run_id, "hold", _who(request))
 
 
 @router.post("/runs/{run_id}/resume", summary="go on after a hold")
-def resume(request: Request, run_id: int) -> dict:
+def resume(request: Request, run_id: RunId) -> dict:
     return _manager(request).move(run_id, "resume", _who(request))
 
 
 @router.post("/runs/{run_id}/stop", summary="stop the run (stopped_by: the token's name)")
-def stop(request: Request, run_id: int) -> dict:
+def stop(request: Request, run_id: RunId) -> dict:
     return _manager(request).move(run_id, "stop", _who(request))
 
 
 @router.post("/runs/{run_id}/params", summary="a parameter group: the loop's reply")
-def params(request: Request, run_id: int, body: ParamsBody) -> dict:
+def params(request: Request, run_id: RunId, body: ParamsBody) -> dict:
     return _manager(request).params(run_id, body.values, body.at_tick, body.ramp_ticks,
                                     _who(request))
 
 
 @router.put("/runs/{run_id}/notes", summary="the run's notes")
-def notes(request: Request, run_id: int, body: NotesBody) -> dict:
+def notes(request: Request, run_id: RunId, body: NotesBody) -> dict:
     return _manager(request).notes(run_id, body.notes, _who(request))
 
 
 @router.post("/runs/{run_id}/pin", summary="pin: the disk budget never prunes its trace")
-def pin(request: Request, run_id: int) -> dict:
+def pin(request: Request, run_id: RunId) -> dict:
     return _manager(request).pin(run_id, True, _who(request))
 
 
 @router.delete("/runs/{run_id}/pin", summary="unpin")
-def unpin(request: Request, run_id: int) -> dict:
+def unpin(request: Request, run_id: RunId) -> dict:
     return _manager(request).pin(run_id, False, _who(request))
 
 
 @router.get("/runs/{run_id}/files/{name}", response_class=FileResponse,
             summary="one of the run directory's own files (trace.htr, summary.json, ...)")
-def run_file(request: Request, run_id: int, name: str) -> FileResponse:
+def run_file(request: Request, run_id: RunId, name: str) -> FileResponse:
     row = _manager(request).store.run(run_id, record=False)
     own = {p.name: p for p in RunDirectory(row["run_dir"]).own_files()}
     path = own.get(name)
@@ -140,5 +144,5 @@ def run_file(request: Request, run_id: int, name: str) -> FileResponse:
 
 
 @router.delete("/runs/{run_id}", status_code=204, summary="remove an ended run and its files")
-def delete_run(request: Request, run_id: int):
+def delete_run(request: Request, run_id: RunId):
     _manager(request).delete(run_id)

@@ -6,6 +6,7 @@ models and their second-stage checks (hil.experiment.setup.setup_from_dict) with
 import json
 import re
 import tomllib
+from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request
 
@@ -82,7 +83,13 @@ def _who(request: Request) -> str | None:
 
 async def _save(request: Request, name: str | None) -> dict:
     data, source = await read_setup(request)
-    setup = setup_from_dict(data)
+    try:
+        setup = setup_from_dict(data)
+    except SetupInvalid:
+        raise
+    except (ValueError, ArithmeticError, TypeError) as exc:  # a check the values broke
+        raise SetupInvalid([FieldError("body", f"refused by the setup's checks: "
+                                               f"{type(exc).__name__}: {exc}")]) from None
     name = check_slug(name) if name is not None else slug_of(setup.name)
     version = _store(request).put_setup(name, setup.to_dict(), source, _who(request))
     return _store(request).setup(name, version)
@@ -122,7 +129,9 @@ def delete_setup(request: Request, name: str = NamePath):
 
 
 @router.get("/setups/{name}/versions/{version}", summary="one version of a setup")
-def get_setup_version(request: Request, version: int, name: str = NamePath) -> dict:
+def get_setup_version(request: Request,
+                      version: Annotated[int, Path(ge=1, le=2**62, description="its number")],
+                      name: str = NamePath) -> dict:
     return _store(request).setup(check_slug(name), version)
 
 
