@@ -3,7 +3,9 @@ safe-stops, parent_lost), nothing outlives them; a service restarted on the same
 directory lists the run as interrupted and its trace downloads and reads. Driven through
 hil.client, the lab scripts' client, with the token of HIL_TOKEN."""
 
+import re
 import signal
+from pathlib import Path
 
 import pytest
 from service_process import ROOT, Service, children
@@ -32,8 +34,11 @@ def test_a_killed_service_leaves_an_interrupted_run_with_its_trace(tmp_path):
         left = first.kill(signal.SIGKILL)
     assert not left, f"processes outlived the killed service: {left}"
 
+    (prefix,) = re.findall(r"segments (hil_[0-9a-f]+)_\*", (data / "service.log").read_text())
     second = Service(data, env={"HIL_TOKEN": TOKEN})
     try:
+        # the restarted service removed the shared memory the killed one's run left
+        assert not list(Path("/dev/shm").glob(f"{prefix}_*"))
         with Client(second.url, token=TOKEN) as hil:
             run = hil.run(rid)
             assert run["state"] == "interrupted" and run["fault"] == "parent_lost"

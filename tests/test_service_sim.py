@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 from service_process import ROOT, Service, children
 
+from hil.client import Client
+
 pytestmark = pytest.mark.timeout(600)
 
 
@@ -28,11 +30,13 @@ def test_the_sim_rig_lives_with_the_service_and_runs_go_free_on_it(tmp_path):
         loose = http.post("/api/runs", headers=auth, json={"setup": "jpd", "profile":
                                                            "lockstep"})
         assert loose.status_code == 422 and loose.json()["field"] == "profile"
-        got = http.post("/api/runs", headers=auth, json={"setup": "jpd", "duration_s": 1.0})
-        assert got.status_code == 201, got.text
-        run = svc.wait_run(got.json()["id"], ("done", "faulted", "stopped", "invalid"))
+        with Client(svc.url, data_dir=svc.data_dir) as hil:
+            rid = hil.start("jpd", duration_s=1.0)["id"]
+            record = hil.wait(rid, timeout_s=120)
+            run = hil.run(rid)
+        assert record == run["record"]
+        assert record["ticks"] == 1000, (record["state"], record["fault"], record["fault_detail"])
         assert (run["state"], run["mode"], run["profile"]) == ("done", "free", "vm"), run
-        assert run["record"]["ticks"] == 1000
         assert [p for p in children(svc.proc.pid) if " sim " in _command(p)] == sims
     finally:
         left = svc.kill()

@@ -18,6 +18,7 @@ from fastapi import FastAPI, HTTPException
 from fastapi.responses import FileResponse, HTMLResponse, Response
 
 import hil
+from hil.loop import shm
 from hil.service import errors
 from hil.service.runs import Rig, RunManager, prune
 from hil.service.runs_api import router as runs_router
@@ -94,6 +95,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(_app):
+        for prefix, names in shm.remove_stale().items():  # what a killed service's runs left
+            _logger.info("removed the stale shared memory of %s: %s", prefix, ", ".join(names))
         config.rig.open()
         service.prune()
         try:
