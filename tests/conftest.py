@@ -78,6 +78,7 @@ TIERS = {
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
     "test_service_api.py": "cli",
+    "test_service_fuzz.py": "cli",
     "test_service_restart.py": "cli",
     "test_service_sim.py": "cli",
 }
