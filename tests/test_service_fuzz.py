@@ -15,9 +15,10 @@ BOUND = ("--checks", "not_a_server_error", "--max-examples", "4", "--max-time", 
 
 
 def _fuzz(svc: Service, *args) -> subprocess.CompletedProcess:
+    """schemathesis run, in the data directory's parent (it keeps a cache where it runs)."""
     return subprocess.run([sys.executable, "-m", "schemathesis.cli", "run",
                            f"{svc.url}/openapi.json", *BOUND, *args], capture_output=True,
-                          text=True, timeout=300)
+                          text=True, timeout=300, cwd=svc.data_dir.parent)
 
 
 @pytest.fixture(scope="module")
