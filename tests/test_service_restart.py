@@ -1,7 +1,8 @@
 """SIGKILL of the service mid-run: the loop and the recorder end on their own (the loop
 safe-stops, parent_lost), nothing outlives them; a service restarted on the same data
-directory lists the run as interrupted and its trace downloads and reads. Driven through
-hil.client, the lab scripts' client, with the token of HIL_TOKEN."""
+directory lists the run as interrupted and its trace downloads and reads. SIGTERM instead:
+the service stops its run (stopped by `service`) and records it before it exits. Driven
+through hil.client, the lab scripts' client."""
 
 import re
 import signal
@@ -50,3 +51,23 @@ def test_a_killed_service_leaves_an_interrupted_run_with_its_trace(tmp_path):
             assert hil.health()["state"] == "idle"
     finally:
         assert not second.kill()
+
+
+def test_a_terminated_service_stops_its_run_first(tmp_path):
+    data = tmp_path / "data"
+    svc = Service(data)
+    try:
+        with Client(svc.url, data_dir=data) as hil:
+            hil.put_setup(ROOT / "examples" / "joint-pd.toml", name="jpd")
+            rid = hil.start("jpd", duration_s=60.0)["id"]
+            svc.wait_run(rid, ("running",))
+    finally:
+        left = svc.kill(signal.SIGTERM)
+    assert not left, f"processes outlived the service: {left}"
+    again = Service(data)
+    try:
+        run = again.http.get(f"/api/runs/{rid}").json()
+        assert run["state"] == "stopped" and run["record"]["stopped_by"] == "service"
+        assert 0 < run["record"]["ticks"] < 60_000
+    finally:
+        assert not again.kill()

@@ -334,8 +334,9 @@ class RunManager:
         """Stop the active run (stopped by `service`) and wait for its record."""
         active = self.active
         if active is not None and not active.ended:
-            with contextlib.suppress(Exception):
-                active.session.stop(by="service")
+            # taken by the run's thread: sent once the loop can take it (one still
+            # configuring is stopped as soon as it is armed, before it runs)
+            active.session.request_stop("service")
             active.thread.join(timeout_s)
 
 
