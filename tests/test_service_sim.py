@@ -1,13 +1,18 @@
 """`hil serve --rig sim`: the service owns one `hil sim` process for its lifetime and runs free
 against it under the `vm` profile; a run asking for a looser profile is refused; at the end
-the stand-in process goes with the service."""
+the stand-in process goes with the service. `hil serve --rig FILE`: the `rig` profile, and
+the rig's claim held by another process refuses a start with that holder."""
 
+import json
+import os
 from pathlib import Path
 
 import pytest
 from service_process import ROOT, Service, children
 
 from hil.client import Client
+from hil.experiment.claim import claim_connection
+from hil.standin import SimProcess
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -41,3 +46,29 @@ def test_the_sim_rig_lives_with_the_service_and_runs_go_free_on_it(tmp_path):
     finally:
         left = svc.kill()
     assert not left, f"outlived the service: {left}"
+
+
+def test_a_rig_claimed_by_someone_else_refuses_the_start_with_its_holder(tmp_path):
+    """A connection file (here a `hil sim` this test started): the `rig` profile, and a start
+    while this process holds the rig's claim (as a `hil run` from a shell would) is 409 with
+    this process as the holder; nothing runs."""
+    with SimProcess(("--period", "0.001")) as sim:
+        connection = tmp_path / "rig.json"
+        connection.write_text(json.dumps(sim.connection))
+        svc = Service(tmp_path / "data", "--rig", str(connection))
+        try:
+            health = svc.http.get("/api/health").json()
+            assert (health["rig"], health["profile"]) == ("connection", "rig")
+            http, auth = svc.http, svc.auth
+            assert http.post("/api/setups", params={"name": "jpd"}, headers={
+                **auth, "content-type": "application/toml"},
+                content=(ROOT / "examples" / "joint-pd.toml").read_bytes()).status_code == 201
+            loose = http.post("/api/runs", headers=auth, json={"setup": "jpd", "profile": "vm"})
+            assert loose.status_code == 422 and "looser than 'rig'" in loose.json()["reason"]
+            with claim_connection(sim.connection):
+                got = http.post("/api/runs", headers=auth, json={"setup": "jpd"})
+            assert got.status_code == 409 and got.json()["holder"]["pid"] == os.getpid()
+            assert http.get("/api/runs").json()["runs"] == []
+        finally:
+            left = svc.kill()
+    assert not left
