@@ -120,7 +120,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
         active = runs.active
         live = None if active is None or active.ended else active.live()
         return {"status": "ok", "version": hil.__version__, "rig": config.rig.kind,
-                "rig_name": config.rig.name, "profile": runs.loosest.name,
+                "rig_name": config.rig.name, "profile": config.rig.default_profile,
+                "loosest_profile": runs.loosest.name,
                 "state": "idle" if live is None else live["state"],
                 "run": None if live is None else active.id}
 
@@ -156,10 +157,9 @@ def create_app(config: ServiceConfig) -> FastAPI:
             schema = setup_schema()
             schema.pop("$schema", None)
             defs = schema.pop("$defs", {})
-            text = _retarget(schema)
             components = doc.setdefault("components", {}).setdefault("schemas", {})
             components.update({k: _retarget(v) for k, v in defs.items()})
-            components["Setup"] = text
+            components["Setup"] = _retarget(schema)
             app.openapi_schema = doc
         return app.openapi_schema
 
