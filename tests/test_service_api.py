@@ -305,3 +305,18 @@ def test_named_tokens_and_read_only_viewers(service, setup_name):
     assert got.status_code == 200 and got.json()["created_by"] == "lab-pc"
     mode = (service.data_dir / "token").stat().st_mode & 0o777
     assert mode == 0o600
+
+
+def test_the_demo_starts_a_paced_run_a_newcomer_can_watch(tmp_path):
+    svc = Service(tmp_path / "data", "--demo")
+    try:
+        end = time.monotonic() + 60
+        while not svc.http.get("/api/runs").json()["runs"]:  # started once the service is up
+            assert time.monotonic() < end, svc.output()
+            time.sleep(0.1)
+        run = svc.wait_run(1, ("running", "done"))
+        assert run["setup_name"] == "demo" and run["paced"] and run["started_by"] == "admin"
+        out = svc.output()
+        assert f"{svc.url}/docs" in out and "curl -s -H" in out and f"{svc.url}/api/runs/1" in out
+    finally:
+        assert not svc.kill()
