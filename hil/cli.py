@@ -14,6 +14,8 @@ COMMANDS = {
     "clean": ("hil.tools.clean", "remove shared memory left by runs whose processes all died"),
     "bench": ("hil.tools.bench", "benchmarks of the loop against the machine's floor (cyclictest)"),
     "sweep": ("hil.sweep.cli", "batch sweeps of lockstep runs on Dask (local or a cluster)"),
+    "serve": ("hil.service.serve", "the service: HTTP API for setups, runs and their history"),
+    "token": ("hil.service.token", "make a named bearer token for the service (--viewer)"),
 }
 
 

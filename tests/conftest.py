@@ -42,6 +42,8 @@ TIERS = {
     "test_standin_dynamics.py": "unit",
     "test_standin_friction.py": "unit",
     "test_standin_sensors.py": "unit",
+    "test_service_security.py": "unit",
+    "test_service_store.py": "unit",
     # wire: the drivers and the stand-in over real ptys, CAN buses and processes
     "test_bridge_budget.py": "wire",
     "test_drive_contract.py": "wire",
@@ -82,6 +84,10 @@ TIERS = {
     "test_run_user_errors.py": "cli",
     "test_service_stream.py": "cli",
     "test_sweep.py": "cli",
+    "test_service_api.py": "cli",
+    "test_service_fuzz.py": "cli",
+    "test_service_restart.py": "cli",
+    "test_service_sim.py": "cli",
 }
 
 
