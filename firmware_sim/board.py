@@ -156,7 +156,9 @@ class StandInConfig:
     # natural frequencies are 270 and 876 Hz (Table D-3). Off unless asked for.
     vibration_amplitude: float = 0.0
     vibration_hz: float = 270.0
-    faults: tuple[Fault, ...] = ()  # firmware_sim.faults; times in plant time
+    faults: tuple[Fault, ...] = ()  # firmware_sim.faults; times in plant time from the clock's
+    # origin: "standin" its power-up, "run" the run's tick 0 (StandIn.start_run_clock)
+    fault_clock: str = "standin"
     can_channel: str = "standin"  # python-can virtual channel of the CiA-402 drives
 
 
@@ -298,7 +300,7 @@ class StandIn:
         self.plant = DualArmPlant(self.config.plant)
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
-        self.faults = FaultPlan(cfg.faults)
+        self.faults = FaultPlan.on_clock(cfg.faults, cfg.fault_clock)
         on_nsk = [w for w in cfg.joints if w.drive == "nsk"]
         if len(on_nsk) > MAX_NSK_JOINTS or len(cfg.accels) > N_ADC:
             raise ValueError(f"the board takes at most {MAX_NSK_JOINTS} joints on NSK drives "
@@ -398,6 +400,13 @@ class StandIn:
             if w.axis == axis and w.drive == "nsk":
                 return self.drives[(w.arm, w.joint)]
         raise KeyError(f"no drive at axis {axis}")
+
+    def start_run_clock(self, t: float | None = None):
+        """The run's tick 0 read the registers latched at plant time t (s; None: now, as in
+        lockstep): the faults of a plan on the `run` clock count from there (on the
+        `standin` clock nothing changes)."""
+        if self.config.fault_clock == "run":
+            self.faults.start(self.plant.t if t is None else t)
 
     def close(self):
         """Take the CiA-402 drives off the CAN bus (nothing else holds resources)."""

@@ -1,7 +1,7 @@
 """Fault injection: what can go wrong on the rig, selectable per run of the stand-in.
 
 A fault is written `KIND@AT[+DURATION][:TARGET][=VALUE]` (times in s of plant time from the
-start of the run; no duration: until the end of the run), for example
+plan's origin; no duration: until the end of the run), for example
 
     chain-garbage@0.5+0.2        random bytes instead of the drive chain's answers
     bridge-corrupt@1.0+0.01:up   frames to the host corrupted for 10 ms
@@ -9,7 +9,10 @@ start of the run; no duration: until the end of the run), for example
     drive-emcy@1.0:right2=0x4310 the Right elbow's CiA-402 drive sends a warning EMCY
     encoder-glitch@1.5:right1=800  the Right shoulder's counter slips by 800 counts
 
-Each part of the stand-in asks `FaultPlan.active(kind, t, target)` at its own time.
+Each part of the stand-in asks `FaultPlan.active(kind, t, target)` at its own plant time t.
+The plan's origin is where AT counts from (FAULT_CLOCKS): the stand-in's power-up (`standin`,
+origin 0) or the run's tick 0 (`run`: no fault is active until the run marks its tick 0 with
+`start(origin_s)`, the plant time of the registers that tick read).
 """
 
 from dataclasses import dataclass, field
@@ -31,6 +34,10 @@ FAULT_KINDS = {
                        "ADC channel 0..7", 1),
     "estop": ("an arm's enable input opens: its drives lose power", "left | right", 0),
 }
+FAULT_CLOCKS = ("run", "standin")  # what AT counts from: the run's tick 0, the power-up
+# Plant time is a float sum of periods: a fault due at the end of a tick is counted in it even
+# when the sum falls a rounding error short (1 ns is far below any period).
+SLACK_S = 1e-9
 JOINT_NAMES = {"left1": (0, 0), "left2": (0, 1), "right1": (1, 0), "right2": (1, 1)}
 ARM_NAMES = {"left": 0, "right": 1}
 
@@ -56,8 +63,9 @@ class Fault:
                              f"{sorted(_targets(self.kind))}")
 
     def active(self, t: float) -> bool:
-        """True at plant time t (s)."""
-        return self.at_s <= t and (self.duration_s is None or t < self.at_s + self.duration_s)
+        """True at time t (s) from the plan's origin."""
+        return self.at_s - SLACK_S <= t and (self.duration_s is None
+                                             or t < self.at_s + self.duration_s - SLACK_S)
 
     def to_text(self) -> str:
         text = f"{self.kind}@{self.at_s:g}"
@@ -115,24 +123,49 @@ def _number(text: str) -> float:
 
 @dataclass
 class FaultPlan:
-    """The faults of one run."""
+    """The faults of one run; `origin_s` is the plant time (s) AT counts from, None until the
+    run's tick 0 is marked (`start`): nothing is active before."""
 
     faults: tuple[Fault, ...] = ()
+    origin_s: float | None = 0.0
     _fired: set = field(default_factory=set)
+
+    @classmethod
+    def on_clock(cls, faults: tuple[Fault, ...], clock: str) -> "FaultPlan":
+        """The plan counting from `clock` (FAULT_CLOCKS); ValueError for another name."""
+        if clock not in FAULT_CLOCKS:
+            raise ValueError(f"fault clock {clock!r} unknown; known: {', '.join(FAULT_CLOCKS)}")
+        return cls(tuple(faults), 0.0 if clock == "standin" else None)
+
+    def start(self, origin_s: float):
+        """Count AT from plant time origin_s (s) from now on (a run's tick 0); one-shot
+        faults fire again on the new clock."""
+        self.origin_s = float(origin_s)
+        self._fired.clear()
 
     def active(self, kind: str, t: float, target: str | None = None) -> list[Fault]:
         """Faults of `kind` (for `target`, if given) active at plant time t."""
-        if not self.faults:  # the usual case, asked several times per tick
+        if not self.faults or self.origin_s is None:  # the usual case, asked per tick
             return []
-        return [f for f in self.faults if f.kind == kind and f.active(t)
+        rel = t - self.origin_s
+        return [f for f in self.faults if f.kind == kind and f.active(rel)
                 and (target is None or f.target == target)]
 
     def fire_once(self, kind: str, t: float, target: str) -> list[Fault]:
-        """Faults of `kind` for `target` whose start has come and that have not fired yet
-        (one-shot)."""
-        if not self.faults:
+        """Faults of `kind` for `target` whose start has come at plant time t and that have
+        not fired yet (one-shot)."""
+        if not self.faults or self.origin_s is None:
             return []
+        rel = t - self.origin_s
         due = [f for f in self.faults if f.kind == kind and f.target == target
-               and f.at_s <= t and f not in self._fired]
+               and f.at_s - SLACK_S <= rel and f not in self._fired]
         self._fired.update(due)
         return due
+
+    def active_mask(self, t: float) -> int:
+        """The faults active at plant time t as bits: bit i for `faults[i]` (a one-shot fault
+        counts as active from its AT on, for its duration if it has one)."""
+        if self.origin_s is None:
+            return 0
+        rel = t - self.origin_s
+        return sum(1 << i for i, f in enumerate(self.faults) if f.active(rel))

@@ -12,12 +12,25 @@ for `hil sim`), it writes one JSON line per event, every time in plant time (the
 own clock, which a stall of the machine stops along with the plant, so the figures do not
 depend on the VM's timing): the bridge watchdog's trips with the last good host frame before
 them, the plant's state at fixed plant times after a trip, the CiA-402 drives' faults, lost
-SYNC / heartbeat and quick stops, and a summary at exit. docs/wire.md lists them.
+SYNC / heartbeat and quick stops, the run's tick 0 and each injected fault as it begins, and
+a summary at exit. docs/wire.md lists them.
+
+The control socket (a UDP port on 127.0.0.1, `control` in the connection) takes JSON
+datagrams from the host. `{"op": "run_start", "seq": U}` says a run's tick 0 read the I/O
+bridge's up frame U: the faults on the `run` clock count from the plant time of the registers
+that frame carried (the stand-in keeps that time for every up frame of the last 65536), so
+the mark is exact however late the datagram comes; a fault due before it came begins when it
+comes. The mark of another run (another U) starts the faults again on its clock. Each
+fault's beginning is reported with the seq of the first up frame sent after it and its
+number after U (`frames`), which the run's trace (`rig.seq`) turns into the tick that read
+it.
 """
 
 import json
+import math
 import os
 import select
+import socket
 import sys
 import threading
 import time
@@ -39,6 +52,8 @@ EVENTS_ENV = "HIL_SIM_EVENTS"  # `hil sim`'s events file when LinkConfig.events_
 # reported: long enough for the joints to coast to rest on their friction.
 AFTER_TRIP_S = (0.5, 1.0, 2.0, 3.0)
 REST_RAD_S = 1e-3  # every |qd| below this: the plant is at rest
+SEQ_SPAN = 1 << 16  # the bridge's up frame seq wraps here
+CONTROL_HOST = "127.0.0.1"  # the control socket's address: the host is on this machine
 
 
 class CanServer(RemoteServer):
@@ -123,6 +138,17 @@ class StandInServer:
         self._can_drives = [d for d in s.drives.values() if isinstance(d, Cia402Drive)]
         self._trips_seen = self.bridge.trips
         self._after = None  # the watchdog trip being followed: what the plant did since
+        self.control = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.control.bind((CONTROL_HOST, 0))
+        self.control.setblocking(False)
+        # Plant time (s) of the registers each up frame carried, by its seq (run_start).
+        self._frame_t = np.full(SEQ_SPAN, np.nan)
+        self._replies = 0  # up frames sent, not wrapped
+        self._start_reply = 0  # the number of the up frame the run's tick 0 read
+        self.run_start: dict | None = None  # the run's tick 0, once marked
+        # Each injected fault's beginning: {index, fault, t, run_t, seq}, seq once a frame went.
+        self.fault_reports: list[dict] = []
+        self._unreported = set(range(len(config.faults)))
 
     def connection(self) -> dict:
         """Everything a host needs to connect (the JSON line `hil sim` prints)."""
@@ -147,6 +173,8 @@ class StandInServer:
                            "host": host, "port": port,
                            "nodes": sorted(w.axis for w in s.config.joints
                                            if w.drive == "cia402")}
+        host, port = self.control.getsockname()[:2]
+        info["control"] = {"host": host, "port": port, "fault_clock": s.config.fault_clock}
         if self.events is not None:
             info["events"] = self.events.path
         return info
@@ -155,7 +183,7 @@ class StandInServer:
         """Run the rig in real time until `stop` is set."""
         period = self.links.period_s
         lines = [ln for ln in (self.bridge_line, self.chain_line) if ln is not None]
-        fds = [ln.master for ln in lines]
+        fds = [ln.master for ln in lines] + [self.control.fileno()]
         next_tick = time.monotonic() + period
         if self.events is not None:
             self.events.write({"event": "start", "t": self.standin.plant.t, "period_s": period,
@@ -185,12 +213,66 @@ class StandInServer:
                 last = s.last
                 self.bridge_line.send(self.bridge.reply(last.counters, last.adc, last.status,
                                                         s.plant.t), now)
+                self._frame_t[self.bridge.seq] = s.plant.t  # the registers' latch time
+                self._replies += 1
+                if self.fault_reports and self.fault_reports[-1]["seq"] is None:
+                    self._frame_went(self.bridge.seq)
         self.bridge_line.flush(now)
+        self._control()
         if self.chain_line is not None:
             data = self.chain_line.receive(now)
             if data:
                 self.chain_line.send(self._chain_faults(s.chain.receive(data)), now)
             self.chain_line.flush(now)
+
+    def _control(self):
+        """Take the host's datagrams on the control socket (module docstring)."""
+        while True:
+            try:
+                data = self.control.recv(4096)
+            except BlockingIOError:
+                return
+            try:
+                msg = json.loads(data)
+                seq = int(msg["seq"]) % SEQ_SPAN if msg.get("op") == "run_start" else None
+            except (ValueError, TypeError, KeyError):
+                seq = None
+            if seq is None or (self.run_start is not None and self.run_start["seq"] == seq):
+                continue  # not a mark, or this run's again
+            s = self.standin
+            t = float(self._frame_t[seq])
+            exact = not math.isnan(t)
+            if not exact:  # a frame this stand-in never sent: count from now
+                t = s.plant.t
+            self._start_reply = self._replies - (self.bridge.seq - seq) % SEQ_SPAN
+            s.start_run_clock(t)  # a new run: its faults begin again
+            if s.config.fault_clock == "run":
+                self._unreported = set(range(len(s.config.faults)))
+            self.run_start = {"event": "run_start", "t": t, "seq": seq, "exact": exact,
+                              "received_t": s.plant.t, "fault_clock": s.config.fault_clock}
+            if self.events is not None:
+                self.events.write(self.run_start)
+
+    def _begun(self):
+        """After a tick: the injected faults that began in it, reported once each."""
+        plan = self.standin.faults
+        mask = plan.active_mask(self.standin.plant.t)
+        for i in sorted(k for k in self._unreported if mask >> k & 1):
+            self._unreported.discard(i)
+            t = self.standin.plant.t
+            self.fault_reports.append({"event": "fault", "index": i,
+                                       "fault": plan.faults[i].to_text(), "t": t,
+                                       "run_t": t - plan.origin_s, "seq": None,
+                                       "frames": None})
+
+    def _frame_went(self, seq: int):
+        """Up frame `seq` is the first sent since these faults began: their report is whole
+        (`frames`: up frames after the one the run's tick 0 read)."""
+        for r in self.fault_reports:
+            if r["seq"] is None:
+                r["seq"], r["frames"] = seq, self._replies - self._start_reply
+                if self.events is not None:
+                    self.events.write(r)
 
     def _tick(self):
         s = self.standin
@@ -198,6 +280,8 @@ class StandInServer:
             s.set_dac(np.zeros(N_DAC, dtype=np.int64))
         s.tick()
         self.ticks += 1
+        if self._unreported and s.faults.origin_s is not None:
+            self._begun()
         if self.events is not None:
             self._report()
 
@@ -241,7 +325,11 @@ class StandInServer:
             a["next"] += 1
 
     def close(self):
+        self.control.close()
         if self.events is not None:
+            for r in self.fault_reports:
+                if r["seq"] is None:  # begun after the host's last frame
+                    self.events.write(r)
             self.events.write({"event": "exit", "t": self.standin.plant.t, "ticks": self.ticks,
                                "late_ticks": self.late_ticks, "lost_s": self.lost_s,
                                "trips": self.bridge.trips})

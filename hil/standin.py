@@ -4,6 +4,12 @@ The stand-in is wired the way the rig description says the real rig is wired, an
 up at the description's home pose (where the host clears the counters). In-process it is
 stepped by the host (lockstep); `open_server` makes it the stand-in process's hardware on
 ptys and a CAN server (`hil sim`); `SimProcess` starts `hil sim` as a child process.
+
+Injected faults count on a clock (firmware_sim.faults.FAULT_CLOCKS): a run's faults on the
+run's clock, from its tick 0, which the run marks through a fault clock: `LockstepFaultClock`
+on the in-process stand-in (exact: the plant time of the registers tick 0 read), or
+`SimFaultClock`, a datagram to the stand-in process's control socket naming the up frame
+tick 0 read (firmware_sim.server).
 """
 
 import dataclasses
@@ -11,6 +17,7 @@ import itertools
 import json
 import os
 import select
+import socket
 import subprocess
 import sys
 import time
@@ -23,12 +30,13 @@ from drivers.rig import ARMS, RigDescription
 from drivers.rig_io import RigIO
 from drivers.transport import LockstepBoard, LockstepChain
 from firmware_sim.board import AccelWiring, JointWiring, StandIn, StandInConfig
+from firmware_sim.faults import FAULT_CLOCKS as FAULT_CLOCKS  # re-exported for hil.tools.sim
 from firmware_sim.faults import FAULT_KINDS as FAULT_KINDS  # re-exported for hil.tools.sim
 from firmware_sim.faults import Fault, parse_fault
 from firmware_sim.links import bridge_line, chain_line
 from firmware_sim.plant import PlantConfig, StringPayload
 from firmware_sim.server import LinkConfig as LinkConfig  # re-exported for hil.tools.sim
-from firmware_sim.server import StandInServer
+from firmware_sim.server import StandInServer, read_events
 from hil.safety.processes import children_shielded
 
 
@@ -72,18 +80,67 @@ def plant_config(friction: bool = True, extra_mass_kg=(0.0, 0.0),
                        payload=None if payload is None else StringPayload(*map(float, payload)))
 
 
+class LockstepFaultClock:
+    """The run's clock of an in-process stand-in's faults (`open_lockstep(fault_clock=)`
+    attaches it): `mark(seq)` at tick 0 (the registers that tick read were latched at the
+    plant's present time: exact); every exchange with the board first publishes into the
+    view given to `bind` (the trace's `sim.faults`) the faults active in the registers of
+    the tick being run, bit i for fault i, so the record of every tick has them, a tick
+    that faults before its step included. `faults`: their texts."""
+
+    traced = True  # publishes sim.faults
+
+    def __init__(self):
+        self._standin = self._plan = self.view = None
+        self.faults: tuple[str, ...] = ()
+
+    def attach(self, standin: StandIn):
+        self._standin, self._plan = standin, standin.faults
+        self.faults = tuple(f.to_text() for f in self._plan.faults)
+
+    def bind(self, view):
+        self.view = view
+
+    def mark(self, seq: int):
+        self._standin.start_run_clock()
+
+    def publish(self):
+        if self.view is not None:
+            self.view[0] = self._plan.active_mask(self._standin.plant.t)
+
+
+class _FaultTracingBoard(LockstepBoard):
+    """The lockstep board that shows a fault clock each tick's registers before the
+    exchange replaces them (in a tick the exchange is the write, before the record)."""
+
+    def __init__(self, standin: StandIn, clock: LockstepFaultClock):
+        super().__init__(standin)
+        self._clock = clock
+
+    def _exchange(self, dac_codes):
+        self._clock.publish()
+        return super()._exchange(dac_codes)
+
+
 def open_lockstep(rig: RigDescription, config: StandInConfig | None = None,
-                  period_s: float = 1e-3, wire: bool = False) -> tuple[RigIO, StandIn]:
+                  period_s: float = 1e-3, wire: bool = False,
+                  fault_clock: LockstepFaultClock | None = None) -> tuple[RigIO, StandIn]:
     """The rig's drivers on a lockstep transport into a new in-process stand-in.
 
     wire=False: direct calls (fastest). wire=True: the NSK protocol and the bridge's frames
     on in-process byte streams, through the same host drivers as the stand-in process and
-    the rig. Joints on CiA-402 drives always go over python-can's virtual bus.
+    the rig. Joints on CiA-402 drives always go over python-can's virtual bus. `fault_clock`
+    (direct calls only) is attached to the stand-in and shown every tick's registers.
     """
     standin = StandIn(config or standin_config(rig), period_s=period_s)
     if wire:
+        if fault_clock is not None:
+            raise ValueError("a fault clock needs the direct-call board (wire=False)")
         board = BridgeBoard(bridge_line(standin))
         chain = NskChain(chain_line(standin)) if standin.chain is not None else None
+    elif fault_clock is not None:
+        fault_clock.attach(standin)
+        board, chain = _FaultTracingBoard(standin, fault_clock), LockstepChain(standin)
     else:
         board, chain = LockstepBoard(standin), LockstepChain(standin)
     nodes = [j.axis for j in rig.joints if j.drive == "cia402"]
@@ -100,6 +157,45 @@ def open_server(rig: RigDescription, config: StandInConfig | None = None,
 def parse_faults(texts) -> tuple[Fault, ...]:
     """Faults from `KIND@AT[+DURATION][:TARGET][=VALUE]` texts (FAULT_KINDS lists kinds)."""
     return tuple(parse_fault(t) for t in texts)
+
+
+def fault_reports(events_path: str) -> tuple[dict | None, list[dict]]:
+    """(the last run's `run_start` event, the `fault` events since) from a stand-in process's
+    events file (firmware_sim.server); (None, []) when no run marked its tick 0 in it."""
+    start, faults = None, []
+    for e in read_events(events_path):
+        if e.get("event") == "run_start":
+            start, faults = e, []
+        elif e.get("event") == "fault" and start is not None:
+            faults.append(e)
+    return start, faults
+
+
+class SimFaultClock:
+    """The run's clock of a stand-in process's faults: `mark(seq)` at tick 0 sends its
+    control socket (`control` of its connection line) the seq of the up frame tick 0 read;
+    the stand-in counts from the plant time of that frame's registers and reports each
+    fault's beginning in its events (firmware_sim.server). A datagram that cannot be sent is
+    an OSError, which faults the run at tick 0 (tick_exception): the faults asked for
+    would never begin."""
+
+    traced = False  # the stand-in process reports its faults in its events
+
+    def __init__(self, control: dict):
+        try:
+            self.address = (str(control["host"]), int(control["port"]))
+        except (TypeError, KeyError, ValueError):
+            raise ValueError(f"a control socket is {{\"host\": ..., \"port\": ...}}, got "
+                             f"{control!r}") from None
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._socket.setblocking(False)
+
+    def mark(self, seq: int):
+        self._socket.sendto(json.dumps({"op": "run_start", "seq": int(seq)}).encode(),
+                            self.address)
+
+    def close(self):
+        self._socket.close()
 
 
 class SimProcess:

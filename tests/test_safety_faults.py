@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 from loop_wrappers import Scripted, WriteLog
 
-import hil.standin
 from drivers.bridge import BridgeBoard
 from drivers.rig import RigDescription, thesis_joints
 from firmware_sim.cia402 import ENABLED, FAULT, SWITCH_ON_DISABLED
@@ -179,19 +178,17 @@ def test_drive_chain_faults_refuse_the_run_while_configuring(prefix, tmp_path):
         assert result.fault_detail.startswith("DriveTimeoutError"), result.fault_detail
 
 
-def test_an_encoder_glitch_is_a_joint_velocity_fault(prefix, tmp_path, monkeypatch):
-    # A count jump is a velocity no arm can have: the setup's SafetyMonitor faults on it.
-    real = hil.standin.standin_config
-    glitch = (parse_fault("encoder-glitch@2.4+0.01:left1=8000"),)
-    monkeypatch.setattr(hil.standin, "standin_config",
-                        lambda *a, **kw: real(*a, **kw, faults=glitch))
-    parts = setup_parts(load_setup(os.path.join(EXAMPLES, "joint-pd.toml")))
+def test_an_encoder_glitch_is_a_joint_velocity_fault(prefix, tmp_path):
+    # A count jump is a velocity no arm can have: the setup's SafetyMonitor faults on it, on
+    # the tick whose registers first hold the jump (0.65 s after tick 0: the run's clock).
+    parts = setup_parts(load_setup(os.path.join(EXAMPLES, "joint-pd.toml")),
+                        faults=["encoder-glitch@0.65+0.01:left1=8000"])
     standin = parts.io.board._standin
     parts = LoopParts(WriteLog(parts.io), parts.controller, parts.holder, parts.close)
     result, writes, flight = run(parts, prefix, tmp_path, duration_s=1.2)
     assert result.fault == FaultCode.JOINT_VELOCITY, (result.fault, result.fault_detail)
     k = result.fault_tick
-    assert 600 <= k < 800
+    assert k == 650
     assert all(np.all(w == 0) for w in writes[k:])
     tr = load_trace(str(flight))
     assert tr.ticks[-1] == k
@@ -202,19 +199,17 @@ def test_an_encoder_glitch_is_a_joint_velocity_fault(prefix, tmp_path, monkeypat
 
 
 @pytest.mark.parametrize("fault, code", [
-    ("estop@2.4:left", FaultCode.ESTOP_INPUT),  # the loop's rig checks, before the step
-    ("encoder-glitch@2.4+0.01:left1=8000", FaultCode.JOINT_VELOCITY),  # the setup's monitor
+    ("estop@0.65:left", FaultCode.ESTOP_INPUT),  # the loop's rig checks, before the step
+    ("encoder-glitch@0.65+0.01:left1=8000", FaultCode.JOINT_VELOCITY),  # the setup's monitor
 ])
-def test_a_fault_code_travels_from_its_check_to_the_summary(monkeypatch, fault, code):
-    real = hil.standin.standin_config
-    monkeypatch.setattr(hil.standin, "standin_config",
-                        lambda *a, **kw: real(*a, **kw, faults=(parse_fault(fault),)))
-    got = run_setup(load_setup(os.path.join(EXAMPLES, "joint-pd.toml")))
+def test_a_fault_code_travels_from_its_check_to_the_summary(fault, code):
+    got = run_setup(load_setup(os.path.join(EXAMPLES, "joint-pd.toml")), faults=[fault])
     assert got.loop["state"] == "faulted" and got.loop["fault"] == code
-    assert got.loop["stopped_by"] is None
+    assert got.loop["stopped_by"] is None and got.loop["fault_tick"] == 650
     assert got.summary["fault"]["code"] == code
     assert got.summary["fault"]["detail"] == got.loop["fault_detail"] != ""
-    assert 0 < got.summary["fault"]["t_s"] < 1.2
+    # exp.t of the last stepped tick: a rig check faults before the tick's step
+    assert round(got.summary["fault"]["t_s"] * 1e3) in (649, 650)
     assert not got.passed  # the setup expects no fault
 
 

@@ -260,7 +260,7 @@ class SetupController(LoopController):
     the loop moves with the joint PD while configuring."""
 
     def __init__(self, setup: Setup, home_q, duration_s: float | None = None, truth=None,
-                 rig: RigDescription | None = None):
+                 rig: RigDescription | None = None, fault_clock=None):
         self.setup = setup
         self.period_s = period = setup.period_s
         self.start_pose = start_pose(setup, home_q)
@@ -278,6 +278,10 @@ class SetupController(LoopController):
                                   self.est.lag)
         self.safety = self._safety()
         self.truth = truth
+        # The run's clock of injected faults (hil.standin: LockstepFaultClock,
+        # SimFaultClock), marked on the first step, tick 0's.
+        self.fault_clock = fault_clock
+        self._unmarked = fault_clock is not None
         self._k = 0
         self.fault: FaultCode | None = None  # set when step returns a status other than OK
         self.fault_detail = ""
@@ -386,6 +390,10 @@ class SetupController(LoopController):
         if self.truth is not None:
             s["true"] = t.add_array(ee_names("", "true."), (2, 2), unit="m",
                                     description="the stand-in plant's end-effector position")
+        if self.fault_clock is not None and self.fault_clock.traced:
+            s["faults"] = ArraySlot(t.add("sim.faults", description=(
+                "injected faults active in this tick's registers, bit i for fault i of "
+                "the run: " + ", ".join(self.fault_clock.faults))), (1,))
         self._slots = s
 
     def bind(self, t: SymbolTable):
@@ -395,6 +403,8 @@ class SetupController(LoopController):
         self.q_d = v.get("q_d")
         self.clear = v.get("clear")
         self.x_true = v.get("true")
+        if "faults" in v:
+            self.fault_clock.bind(v["faults"])
         self.est_values = v.get("est")
         self.stack.bind(**{k: v[k] for k in ("x", "xd", "qdd_c", "m2", "k2", "b2", "comp",
                                              "gain", "delta", "coupling", "obstacles", "f_v",
@@ -454,6 +464,9 @@ class SetupController(LoopController):
 
     def step(self, tick: int, m):
         k = self._k
+        if self._unmarked:  # the run's tick 0: its faults count from here
+            self._unmarked = False
+            self.fault_clock.mark(m.seq)
         q = m.q
         est = self.est
         est.update(q, m.accel, self._tau_last)
@@ -528,31 +541,46 @@ def _live_base(setup: Setup) -> dict:
 
 # -- factories (hil.experiment.child) -------------------------------------------------------
 def setup_parts(setup: Setup, duration_s: float | None = None,
-                rig: RigDescription | None = None) -> LoopParts:
+                rig: RigDescription | None = None, faults=()) -> LoopParts:
     """The setup on a new in-process stand-in wired like `rig` (lockstep). With a `[start]`
     the stand-in powers up there and the counters are cleared there
     (hil.experiment.dual_arm.start_rig),
-    as the thesis's operator placed the arms."""
-    from hil.standin import open_lockstep, plant_config, standin_config
+    as the thesis's operator placed the arms. `faults` (`KIND@AT...` texts,
+    firmware_sim.faults) are injected on the run's clock: AT counts from tick 0, and the
+    trace's `sim.faults` shows them per tick; SetupInvalid (field `--fault`) for a bad one."""
+    from hil.standin import (
+        LockstepFaultClock,
+        open_lockstep,
+        parse_faults,
+        plant_config,
+        standin_config,
+    )
 
     rig = start_rig(rig or RigDescription(), setup)
     p = setup.plant
     payload = None if p.payload is None else (p.payload.stiffness, p.payload.damping,
                                               p.payload.rest_length)
+    try:
+        planned = parse_faults(faults)
+    except ValueError as exc:
+        raise SetupInvalid([("--fault", str(exc))]) from None
     cfg = standin_config(rig, plant=plant_config(p.friction, p.extra_mass_kg, payload),
-                         antialias_r_ohm=p.antialias_r_ohm, seed=setup.seed, noise=setup.noise)
-    io, standin = open_lockstep(rig, cfg, period_s=setup.period_s)
+                         antialias_r_ohm=p.antialias_r_ohm, seed=setup.seed, noise=setup.noise,
+                         faults=planned, fault_clock="run")
+    clock = LockstepFaultClock() if planned else None
+    io, standin = open_lockstep(rig, cfg, period_s=setup.period_s, fault_clock=clock)
     ctrl = SetupController(setup, rig.home_pose(), duration_s, truth=PlantTruth(standin),
-                           rig=rig)
+                           rig=rig, fault_clock=clock)
     return LoopParts(io=io, controller=ctrl, holder=PoseHold(JointPD.for_model(), setup.period_s),
                      close=io.close)
 
 
 def lockstep_parts(setup: dict, duration_s: float | None = None,
-                   rig: dict | None = None) -> LoopParts:
-    """Factory ("hil.experiment.controller:lockstep_parts"): a setup given as plain data."""
+                   rig: dict | None = None, faults=()) -> LoopParts:
+    """Factory ("hil.experiment.controller:lockstep_parts"): a setup given as plain data,
+    `faults` as setup_parts's."""
     return setup_parts(setup_from_dict(setup), duration_s,
-                       RigDescription.from_dict(rig) if rig else None)
+                       RigDescription.from_dict(rig) if rig else None, faults)
 
 
 def free_parts(setup: dict, connection: dict, duration_s: float | None = None,
@@ -561,13 +589,26 @@ def free_parts(setup: dict, connection: dict, duration_s: float | None = None,
     a rig, over the links in `connection` (the JSON line `hil sim` prints), the CiA-402
     drives' heartbeat and SYNC timeouts from the safety profile `profile`
     (hil.safety.profiles). The counters are cleared where the rig stands (its zero offsets);
-    the joint PD moves to a `[start]`."""
+    the joint PD moves to a `[start]`. A stand-in process with a control socket (`control`,
+    hil.standin.SimFaultClock) is told the run's tick 0: its faults count from there."""
     from drivers.connect import open_rig_io, rig_from_connection
+    from hil.standin import SimFaultClock
 
     s = setup_from_dict(setup)
     rig = rig_from_connection(connection)
     io = open_rig_io(rig, connection, period_s=s.period_s,
                      **safety_profile(profile).cia402_options())
-    ctrl = SetupController(s, rig.home_pose(), duration_s, rig=rig)
+    try:
+        clock = SimFaultClock(connection["control"]) if connection.get("control") else None
+    except ValueError as exc:
+        io.close()
+        raise SetupInvalid([("connection.control", str(exc))]) from None
+    ctrl = SetupController(s, rig.home_pose(), duration_s, rig=rig, fault_clock=clock)
+
+    def close():
+        io.close()
+        if clock is not None:
+            clock.close()
+
     return LoopParts(io=io, controller=ctrl, holder=PoseHold(JointPD.for_model(), s.period_s),
-                     close=io.close)
+                     close=close)

@@ -11,6 +11,8 @@ folder is one (so that a later overwrite may remove a run's own files, and nothi
     trace.flight.htr    the flight record, after a fault (hil.loop.flight_record)
     sim-rig.json        the rig description a `hil sim` started for the run powers up with
     connection.json     the links of a free run (the JSON line `hil sim` prints, or a rig's)
+    sim-events.jsonl    the events of a `hil sim` started for the run with faults (its tick 0,
+                        each fault's beginning; firmware_sim.server)
 """
 
 import json
@@ -75,11 +77,16 @@ class RunDirectory:
     def connection(self) -> Path:
         return self.path / "connection.json"
 
+    @property
+    def sim_events(self) -> Path:
+        return self.path / "sim-events.jsonl"
+
     def own_files(self) -> list[Path]:
         """Every file a run writes here, the marker last: what an overwrite of this run may
         remove (whether or not each exists now)."""
         return [self.setup, self.loop_result, self.summary, self.trace, self.end_record,
-                self.flight_record, self.sim_rig, self.connection, self.marker]
+                self.flight_record, self.sim_rig, self.connection, self.sim_events,
+                self.marker]
 
     def remove_own_files(self) -> list[Path]:
         """Before a rerun into this folder (`hil run --overwrite`): remove the files an earlier

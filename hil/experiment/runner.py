@@ -33,7 +33,7 @@ from drivers.errors import RigDescriptionError
 from hil.errors import Busy, FieldError, SetupInvalid
 from hil.experiment.child import build_parts
 from hil.experiment.rundir import MARKER, RunDirectory, is_run_directory
-from hil.experiment.session import RunSession, sim_args_for
+from hil.experiment.session import RunSession, checked_faults, sim_args_for
 from hil.experiment.setup import Setup, load_setup
 from hil.loop.core import Loop, LoopConfig
 from hil.outcome import RunState
@@ -261,6 +261,11 @@ def parser() -> argparse.ArgumentParser:
                         "sim, rig on a connection")
     p.add_argument("--allow-loose-profile", action="store_true",
                    help="let a profile looser than rig (vm, lockstep) run on a connection")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@AT[+DUR][:TARGET][=V]",
+                   help="inject a fault (repeatable; `hil sim --list-faults` lists the kinds), "
+                        "AT and DUR in s counted from the run's tick 0 (t = tick x period): "
+                        "exactly in lockstep, within a tick with --rig sim; the run record's "
+                        "`faults` gives the tick each began")
     p.add_argument("--json", action="store_true",
                    help="print exactly one JSON line on stdout (logs go to stderr)")
     return p
@@ -334,6 +339,10 @@ def _run(args) -> int:
         mode, connection = parse_rig(args.rig)
     except ValueError as exc:
         return refuse(FieldError("--rig", str(exc).removeprefix("--rig: ")))
+    try:
+        faults = checked_faults(args.fault)
+    except SetupInvalid as exc:
+        return refuse(*exc.errors)
     run_dir = (RunDirectory(args.out) if args.out is not None
                else RunDirectory.fresh("runs", setup.name))
     problem = check_out(run_dir.path, args.overwrite) or check_disk(setup, args.duration,
@@ -345,7 +354,7 @@ def _run(args) -> int:
                              paced=args.paced, log=_log,
                              sim_args=sim_args_for(setup) if mode == "sim" else None,
                              profile=args.profile,
-                             allow_loose_profile=args.allow_loose_profile)
+                             allow_loose_profile=args.allow_loose_profile, faults=faults)
     except SetupInvalid as exc:
         return refuse(*exc.errors)
     if args.overwrite and is_run_directory(run_dir.path):

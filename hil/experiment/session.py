@@ -30,12 +30,21 @@ else the setup's, else the default for the rig kind (`choose_profile`: a real co
 under `rig` unless the caller allows a looser one in words); the run record says which
 (`profile`).
 
+Injected faults (`faults`: `KIND@AT[+DUR][:TARGET][=V]` texts, firmware_sim.faults) count
+from the run's tick 0: in lockstep the loop's stand-in gets them (exact to the tick; the
+trace's `sim.faults` shows them), with `sim_args` the `hil sim` child (`--fault-clock run`:
+the loop marks tick 0 on its control socket, the stand-in reports each fault's beginning in
+its events file, `sim-events.jsonl` of the run directory). The run record's `faults` lists
+each with the tick it began (hil.experiment.summary.injected_faults); a run against a
+connection lists those of a `hil sim` that counts on the run's clock and writes events.
+
 `run_setup(setup)` is the batch path: the same loop in this process on a new lockstep stand-in,
 unpaced, no child processes, the trace read back from the ring, under the `lockstep` profile.
 """
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -44,14 +53,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.rig import RigDescription
-from hil.errors import IllegalStateMove
+from hil.errors import IllegalStateMove, SetupInvalid
 from hil.experiment.child import LoopProcess
 from hil.experiment.claim import Claim, claim_connection
 from hil.experiment.controller import setup_parts
 from hil.experiment.dual_arm import start_rig
 from hil.experiment.rundir import RunDirectory
 from hil.experiment.setup import Setup
-from hil.experiment.summary import fault_of, run_line, summarize
+from hil.experiment.summary import fault_of, injected_faults, run_line, summarize
 from hil.loop import shm
 from hil.loop.commands import CommandClient
 from hil.loop.core import Loop, LoopConfig
@@ -59,7 +68,7 @@ from hil.loop.recorder import RecorderProcess, Trace, load_trace
 from hil.loop.ring import FIXED_COLUMNS, RingReader
 from hil.outcome import FaultCode, RunState
 from hil.safety.profiles import LOCKSTEP, choose_profile
-from hil.standin import SimProcess
+from hil.standin import SimProcess, fault_reports, parse_faults
 
 MAX_LOCKSTEP_RING = 1 << 17  # records: an unpaced lockstep run up to 131 s at 1 ms fits whole
 REPLY_POLL_S = 0.002  # how often the reply reader looks (the loop answers between ticks)
@@ -85,22 +94,40 @@ class RunResult:
         return all(e["passed"] for e in self.expectations)
 
 
-def run_meta(setup: Setup, mode: str, duration_s: float | None, profile: str) -> dict:
+def run_meta(setup: Setup, mode: str, duration_s: float | None, profile: str,
+             faults=()) -> dict:
     """The trace's `meta`: the setup, the mode, the duration asked for (s), the safety
-    profile's name."""
-    return {"setup_name": setup.name, "setup": setup.to_dict(), "mode": mode,
+    profile's name, and the injected faults (on the run's clock) when there are any."""
+    meta = {"setup_name": setup.name, "setup": setup.to_dict(), "mode": mode,
             "duration_s": duration_s if duration_s is not None else setup.total_duration_s,
             "profile": profile}
+    if faults:
+        meta.update(faults=list(faults), fault_clock="run")
+    return meta
+
+
+def checked_faults(faults) -> tuple[str, ...]:
+    """The fault texts, each parsed once to refuse a bad one (SetupInvalid, field `--fault`,
+    with the reason) before anything starts."""
+    texts = tuple(str(f) for f in faults)
+    try:
+        parse_faults(texts)
+    except ValueError as exc:
+        raise SetupInvalid([("--fault", str(exc))]) from None
+    return texts
 
 
 def run_setup(setup: Setup, *, duration_s: float | None = None,
-              rig: RigDescription | None = None) -> RunResult:
+              rig: RigDescription | None = None, faults=()) -> RunResult:
     """Run `setup` on a new in-process stand-in, unpaced, under the `lockstep` profile, and
-    judge it (no child processes, no files)."""
-    parts = setup_parts(setup, duration_s, rig)
+    judge it (no child processes, no files); `faults` injected from tick 0 (the loop
+    result's `faults` lists them with the tick each began)."""
+    faults = checked_faults(faults)
+    parts = setup_parts(setup, duration_s, rig, faults)
     config = LoopConfig(**LOCKSTEP.loop_limits(), period_s=setup.period_s, paced=False,
                         ring_capacity=parts.controller.n_ticks + 2, capture_rows=2)
-    loop = Loop(parts, config, meta=run_meta(setup, "lockstep", duration_s, LOCKSTEP.name))
+    loop = Loop(parts, config, meta=run_meta(setup, "lockstep", duration_s, LOCKSTEP.name,
+                                             faults))
     try:
         result = loop.run()
         with RingReader(loop.names["ring"]) as reader:
@@ -108,6 +135,8 @@ def run_setup(setup: Setup, *, duration_s: float | None = None,
     finally:
         loop.close(unlink=True)
     loop_result = result.to_dict()
+    if faults:
+        loop_result["faults"] = injected_faults(trace, faults, period_s=setup.period_s)
     fault = fault_of(result.fault, result.fault_detail, trace)
     summary, traces, expectations = summarize(setup, trace, fault)
     return RunResult(setup, traces, summary, expectations, loop_result)
@@ -157,13 +186,21 @@ class RunSession:
     `duration_s` (s) replaces the setup's duration; `log` takes the session's progress lines.
     `profile`: the safety profile's name, which overrides the setup's `profile` (module
     docstring); `allow_loose_profile` lets one looser than `rig` run on a connection.
-    SetupInvalid (field `--profile` or `profile`) for a profile refused.
+    `faults`: faults to inject, counted from the run's tick 0 (module docstring).
+    SetupInvalid (field `--profile` or `profile`) for a profile refused, (field `--fault`)
+    for a bad fault or faults asked of a connection (the run cannot inject them there).
     """
 
     def __init__(self, setup: Setup, out, *, duration_s: float | None = None,
                  connection: dict | None = None, paced: bool = False,
                  sim_args: tuple | None = None, log: Callable[[str], None] | None = None,
-                 profile: str | None = None, allow_loose_profile: bool = False):
+                 profile: str | None = None, allow_loose_profile: bool = False,
+                 faults=()):
+        self.faults = checked_faults(faults)
+        if self.faults and connection is not None:
+            raise SetupInvalid([("--fault", "a run against a connection cannot inject faults: "
+                                            "give them to its `hil sim --fault` (counted from "
+                                            "this run's tick 0), or use --rig sim or lockstep")])
         kind = ("connection" if connection is not None else "sim" if sim_args is not None
                 else "lockstep")
         self.profile, self.profile_why = choose_profile(kind, profile, setup.profile,
@@ -328,6 +365,8 @@ class RunSession:
         else:
             connection = self.connection
         kwargs = {"setup": setup.to_dict(), "duration_s": self.duration_s}
+        if self.faults and connection is None:
+            kwargs["faults"] = list(self.faults)
         if connection is not None:
             out.connection.write_text(json.dumps(connection, indent=1))
             factory, ring = "setup.free", LoopConfig.ring_capacity
@@ -341,8 +380,8 @@ class RunSession:
                             flight_record_path=str(out.flight_record))
         self.loop = loop = LoopProcess(
             factory, kwargs, config, result_path=str(out.loop_result),
-            meta=dict(run_meta(setup, self.mode, self.duration_s, self.profile.name),
-                      paced=self.paced))
+            meta=dict(run_meta(setup, self.mode, self.duration_s, self.profile.name,
+                               self.faults), paced=self.paced))
         loop.start()
         try:
             # The recorder starts while the loop configures (its start-up would otherwise
@@ -381,6 +420,11 @@ class RunSession:
         watchdog = self.profile.bridge_watchdog_s
         if watchdog is not None and "--watchdog" not in args:  # the profile's bridge watchdog
             args = (*args, "--watchdog", f"{watchdog:g}")
+        if self.faults:  # on the run's clock; their beginnings come back in the events
+            args = (*args, *(a for f in self.faults for a in ("--fault", f)),
+                    "--fault-clock", "run")
+            if "--events" not in args:
+                args = (*args, "--events", str(self.out.sim_events))
         if self.setup.start is not None:  # the stand-in powers up at the setup's start
             self.out.sim_rig.write_text(json.dumps(
                 start_rig(RigDescription(), self.setup).to_dict()))
@@ -460,6 +504,7 @@ class RunSession:
         summary, traces, expectations = summarize(setup, trace, fault)
         wall = self._wall_s
         rec = self._recorder_end
+        faults = self._injected(trace)  # the record has `faults` only when some were asked
         line = run_line(setup, summary, traces, expectations, trace, state, stopped_by,
                         mode=self.mode, profile=self.profile.name,
                         paced=self.paced, wall_s=wall,
@@ -469,13 +514,27 @@ class RunSession:
                         param_changes=(self.param_changes if result is None
                                        else result.get("param_log", [])),
                         trace_file=str(out.trace) if out.trace.exists() else None,
-                        out_dir=str(out.path))
+                        out_dir=str(out.path), **({"faults": faults} if faults else {}))
         line["param_log"] = self.param_log
         out.summary.write_text(json.dumps(line, indent=1))
         self.run_result = RunResult(setup, traces, summary, expectations, result or {},
                                     self.profile.name)
         self.record = line
         return line
+
+    def _injected(self, trace) -> list[dict]:
+        """The run's injected faults with the tick each began (module docstring)."""
+        period = self.setup.period_s
+        if self.mode == "lockstep":
+            return injected_faults(trace, self.faults, period_s=period)
+        connection = self.sim.connection if self.sim is not None else self.connection
+        planned = connection.get("faults") or []
+        clock = (connection.get("control") or {}).get("fault_clock")
+        events = connection.get("events")
+        if not planned or clock != "run":
+            return []
+        _, reports = fault_reports(events) if events and os.path.exists(events) else (None, [])
+        return injected_faults(trace, planned, reports, period_s=period)
 
     def close(self):
         """Stop a run that still goes (`stopped_by` session), release everything; no record."""

@@ -24,6 +24,7 @@ from hil.loop.symbols import arm_joint_names
 from hil.loop.trace_file import FLAG_HELD, FLAG_LATE, FLAG_OVERRUN, Trace
 from hil.maths.model import controller_model
 from hil.outcome import RunState
+from hil.standin import parse_faults
 
 TRACES = {  # RunResult.traces name -> its [arm, ...] columns
     "q": arm_joint_names("q"), "qd": arm_joint_names("qd"), "qdd": arm_joint_names("qdd"),
@@ -299,6 +300,63 @@ def run_line(setup: Setup, summary: dict, traces: dict, expectations: list, trac
     line["passed"] = ok
     line["summary"] = summary
     return jsonable(line)
+
+
+def injected_faults(trace, planned, reports=None, period_s: float = 1e-3) -> list[dict]:
+    """Each injected fault of the run (`planned`: its `KIND@AT...` texts, in order) and the
+    tick it began on the run's clock: `{fault, at_s, tick, t_s}` (t_s = tick x period_s;
+    tick None when it did not begin within the trace). In lockstep (`reports` None) the first
+    tick whose `sim.faults` has the fault's bit; against a stand-in process (`reports`: its
+    fault events, hil.standin.fault_reports), the tick that read the first up frame the
+    stand-in sent after the fault began (`frames` after tick 0's, counted in the trace's
+    `rig.seq`), with the stand-in's own run time of it (`standin_run_t_s`)."""
+    out = [{"fault": text, "at_s": f.at_s, "tick": None, "t_s": None}
+           for text, f in zip(planned, parse_faults(planned), strict=True)]
+    if reports is None:
+        if "sim.faults" in trace:
+            _first_ticks(trace, "sim.faults", {i: _bit(i) for i in range(len(out))}, out)
+    else:
+        frames = {}
+        for r in reports:
+            if 0 <= r["index"] < len(out):
+                out[r["index"]]["standin_run_t_s"] = r["run_t"]
+                if r.get("frames") is not None:
+                    frames[r["index"]] = r["frames"]
+        if "rig.seq" in trace and frames:
+            _first_ticks(trace, "rig.seq", frames, out, unwrap=True)
+    for f in out:
+        if f["tick"] is not None:
+            f["t_s"] = f["tick"] * period_s
+    return out
+
+
+def _bit(i: int):
+    return lambda col: (col.astype(np.int64) >> i & 1) == 1
+
+
+def _first_ticks(trace, column: str, wanted: dict, faults: list[dict], unwrap: bool = False):
+    """Each fault's `tick`: the trace's tick at the first row where its test holds (wanted:
+    index -> a test of the column's values, or with `unwrap` the number of frames after the
+    first row's, `rig.seq` counted across its wraps at 2^16). Read in chunks."""
+    left = dict(wanted)
+    base = prev = None
+    total = 0
+    for block in trace.chunks(["tick", column]):
+        col = block[:, 1]
+        if unwrap:
+            seq = col.astype(np.int64)
+            if base is None:
+                base = prev = int(seq[0])
+            steps = np.diff(seq, prepend=prev) % 65536
+            counted = total + np.cumsum(steps)
+            total, prev = int(counted[-1]), int(seq[-1])
+        for i, test in list(left.items()):
+            rows = np.flatnonzero(counted >= test if unwrap else test(col))
+            if len(rows):
+                faults[i]["tick"] = int(block[rows[0], 0])
+                del left[i]
+        if not left:
+            return
 
 
 def jsonable(obj):

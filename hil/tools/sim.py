@@ -23,6 +23,7 @@ from drivers.rig import RigDescription
 from hil.safety.processes import ignore_terminal_signals, parent_alive
 from hil.safety.profiles import PROFILES, VM
 from hil.standin import (
+    FAULT_CLOCKS,
     FAULT_KINDS,
     LinkConfig,
     open_server,
@@ -54,6 +55,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-friction", action="store_true", help="frictionless joints")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@AT[+DUR][:TARGET][=V]",
                    help="inject a fault (repeatable); --list-faults shows the kinds")
+    p.add_argument("--fault-clock", choices=FAULT_CLOCKS, default="run",
+                   help="what a fault's AT counts from: run (default) the tick 0 of the run "
+                        "driving this stand-in (the run marks it on the control socket; no "
+                        "fault begins before), standin this process's start")
     p.add_argument("--list-faults", action="store_true", help="print the fault kinds and exit")
     p.add_argument("--bridge-baudrate", type=int, help="model the bridge link's byte time")
     p.add_argument("--bridge-latency", type=float, default=0.0, help="bridge link latency, s")
@@ -109,7 +114,8 @@ def main(argv=None) -> int:
         faults = parse_faults(args.fault)
         config = standin_config(rig, plant_config(friction=not args.no_friction),
                                 antialias_r_ohm=args.antialias_r_ohm, seed=args.seed,
-                                noise=not args.no_noise, faults=faults)
+                                noise=not args.no_noise, faults=faults,
+                                fault_clock=args.fault_clock)
         links = LinkConfig(period_s=args.period, watchdog_s=watchdog,
                            bridge_baudrate=args.bridge_baudrate,
                            bridge_latency_s=args.bridge_latency,
@@ -120,6 +126,10 @@ def main(argv=None) -> int:
     except (OSError, ValueError) as exc:
         print(f"hil sim: {exc}", file=sys.stderr)
         return 2
+    if faults:
+        print(f"hil sim: faults {', '.join(f.to_text() for f in faults)} counted from "
+              + ("the tick 0 of the run that drives this stand-in" if args.fault_clock == "run"
+                 else "this stand-in's start"), file=sys.stderr, flush=True)
     stop = threading.Event()
     # A child stops on its parent's SIGTERM only; the terminal's signals are the parent's.
     stop_signals = [signal.SIGTERM] + ([signal.SIGINT] if args.parent_pid is None else [])
