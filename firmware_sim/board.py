@@ -401,12 +401,12 @@ class StandIn:
                 return self.drives[(w.arm, w.joint)]
         raise KeyError(f"no drive at axis {axis}")
 
-    def start_run_clock(self, t: float | None = None):
-        """The run's tick 0 read the registers latched at plant time t (s; None: now, as in
-        lockstep): the faults of a plan on the `run` clock count from there (on the
-        `standin` clock nothing changes)."""
+    def start_run_clock(self):
+        """The run's tick 0 reads the registers latched now (lockstep: the host steps the
+        plant one period per tick): the faults of a plan on the `run` clock count from the
+        plant's present time (on the `standin` clock nothing changes)."""
         if self.config.fault_clock == "run":
-            self.faults.start(self.plant.t if t is None else t)
+            self.faults.start(self.plant.t)
 
     def close(self):
         """Take the CiA-402 drives off the CAN bus (nothing else holds resources)."""

@@ -15,6 +15,7 @@ origin 0) or the run's tick 0 (`run`: no fault is active until the run marks its
 `start(origin_s)`, the plant time of the registers that tick read).
 """
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 # kind -> (what it does, what the target names, default value)
@@ -123,12 +124,14 @@ def _number(text: str) -> float:
 
 @dataclass
 class FaultPlan:
-    """The faults of one run; `origin_s` is the plant time (s) AT counts from, None until the
-    run's tick 0 is marked (`start`): nothing is active before."""
+    """The faults of one run, on one clock: plant time from `origin_s` (None until the run's
+    tick 0 is marked with `start`: nothing is active before), or the run's own time as a
+    function (`follow`: a stand-in process counting the run's frames)."""
 
     faults: tuple[Fault, ...] = ()
     origin_s: float | None = 0.0
     _fired: set = field(default_factory=set)
+    _run_time: Callable[[], float] | None = None
 
     @classmethod
     def on_clock(cls, faults: tuple[Fault, ...], clock: str) -> "FaultPlan":
@@ -140,14 +143,24 @@ class FaultPlan:
     def start(self, origin_s: float):
         """Count AT from plant time origin_s (s) from now on (a run's tick 0); one-shot
         faults fire again on the new clock."""
-        self.origin_s = float(origin_s)
+        self.origin_s, self._run_time = float(origin_s), None
         self._fired.clear()
+
+    def follow(self, run_time: Callable[[], float], origin_s: float):
+        """Count AT on `run_time()` (s of the run's time since its tick 0) from now on,
+        whatever plant time the stand-in's parts ask at; origin_s: the plant time of tick 0
+        (kept for the reports)."""
+        self.origin_s, self._run_time = float(origin_s), run_time
+        self._fired.clear()
+
+    def _rel(self, t: float) -> float:
+        return self._run_time() if self._run_time is not None else t - self.origin_s
 
     def active(self, kind: str, t: float, target: str | None = None) -> list[Fault]:
         """Faults of `kind` (for `target`, if given) active at plant time t."""
         if not self.faults or self.origin_s is None:  # the usual case, asked per tick
             return []
-        rel = t - self.origin_s
+        rel = self._rel(t)
         return [f for f in self.faults if f.kind == kind and f.active(rel)
                 and (target is None or f.target == target)]
 
@@ -156,7 +169,7 @@ class FaultPlan:
         not fired yet (one-shot)."""
         if not self.faults or self.origin_s is None:
             return []
-        rel = t - self.origin_s
+        rel = self._rel(t)
         due = [f for f in self.faults if f.kind == kind and f.target == target
                and f.at_s - SLACK_S <= rel and f not in self._fired]
         self._fired.update(due)
@@ -167,5 +180,9 @@ class FaultPlan:
         counts as active from its AT on, for its duration if it has one)."""
         if self.origin_s is None:
             return 0
-        rel = t - self.origin_s
+        rel = self._rel(t)
         return sum(1 << i for i, f in enumerate(self.faults) if f.active(rel))
+
+    def run_time(self, t: float) -> float | None:
+        """The time (s) on the plan's clock at plant time t; None before the run's tick 0."""
+        return None if self.origin_s is None else self._rel(t)

@@ -16,18 +16,18 @@ SYNC / heartbeat and quick stops, the run's tick 0 and each injected fault as it
 a summary at exit. docs/wire.md lists them.
 
 The control socket (a UDP port on 127.0.0.1, `control` in the connection) takes JSON
-datagrams from the host. `{"op": "run_start", "seq": U}` says a run's tick 0 read the I/O
-bridge's up frame U: the faults on the `run` clock count from the plant time of the registers
-that frame carried (the stand-in keeps that time for every up frame of the last 65536), so
-the mark is exact however late the datagram comes; a fault due before it came begins when it
-comes. The mark of another run (another U) starts the faults again on its clock. Each
-fault's beginning is reported with the seq of the first up frame sent after it and its
-number after U (`frames`), which the run's trace (`rig.seq`) turns into the tick that read
-it.
+datagrams from the host. `{"op": "run_start", "seq": U, "period_s": T}` says a run's tick 0
+read the I/O bridge's up frame U and its ticks are T apart: the faults on the `run` clock
+then count the run's time in host frames (one per tick) after the one U answered, not in
+plant time, so a loop that skips deadlines keeps its faults on its ticks. The stand-in keeps
+what each up frame of the last 65536 answered, so the mark is exact however late the
+datagram comes (a fault due before it came begins when it comes). The mark of another run
+(another U) starts the faults again on its clock. Each fault's beginning is reported with
+the seq of the first up frame sent after it and its number after U (`frames`), which the
+run's trace (`rig.seq`) turns into the tick that read it.
 """
 
 import json
-import math
 import os
 import select
 import socket
@@ -143,6 +143,11 @@ class StandInServer:
         self.control.setblocking(False)
         # Plant time (s) of the registers each up frame carried, by its seq (run_start).
         self._frame_t = np.full(SEQ_SPAN, np.nan)
+        # The host frames received so far (not wrapped: their seq gaps counted) when each up
+        # frame was sent, by its seq; -1: not sent.
+        self._frame_host = np.full(SEQ_SPAN, -1, dtype=np.int64)
+        self._host_frames = 0
+        self._last_ack: int | None = None
         self._replies = 0  # up frames sent, not wrapped
         self._start_reply = 0  # the number of the up frame the run's tick 0 read
         self.run_start: dict | None = None  # the run's tick 0, once marked
@@ -208,12 +213,19 @@ class StandInServer:
         s = self.standin
         data = self.bridge_line.receive(now)
         if data:
-            for codes in self.bridge.receive(data, s.plant.t):
+            good = self.bridge.receive(data, s.plant.t)
+            if good:  # the host's frames, the ones it sent and this one lost included
+                ack = self.bridge.ack
+                self._host_frames += 1 if self._last_ack is None else (
+                    (ack - self._last_ack) % SEQ_SPAN)
+                self._last_ack = ack
+            for codes in good:
                 s.set_dac(codes)
                 last = s.last
                 self.bridge_line.send(self.bridge.reply(last.counters, last.adc, last.status,
                                                         s.plant.t), now)
                 self._frame_t[self.bridge.seq] = s.plant.t  # the registers' latch time
+                self._frame_host[self.bridge.seq] = self._host_frames
                 self._replies += 1
                 if self.fault_reports and self.fault_reports[-1]["seq"] is None:
                     self._frame_went(self.bridge.seq)
@@ -235,23 +247,35 @@ class StandInServer:
             try:
                 msg = json.loads(data)
                 seq = int(msg["seq"]) % SEQ_SPAN if msg.get("op") == "run_start" else None
+                period = float(msg.get("period_s", self.links.period_s))
             except (ValueError, TypeError, KeyError):
                 seq = None
-            if seq is None or (self.run_start is not None and self.run_start["seq"] == seq):
+            if seq is None or not period > 0 or (self.run_start is not None
+                                                 and self.run_start["seq"] == seq):
                 continue  # not a mark, or this run's again
-            s = self.standin
-            t = float(self._frame_t[seq])
-            exact = not math.isnan(t)
-            if not exact:  # a frame this stand-in never sent: count from now
-                t = s.plant.t
-            self._start_reply = self._replies - (self.bridge.seq - seq) % SEQ_SPAN
-            s.start_run_clock(t)  # a new run: its faults begin again
-            if s.config.fault_clock == "run":
-                self._unreported = set(range(len(s.config.faults)))
-            self.run_start = {"event": "run_start", "t": t, "seq": seq, "exact": exact,
-                              "received_t": s.plant.t, "fault_clock": s.config.fault_clock}
-            if self.events is not None:
-                self.events.write(self.run_start)
+            self._mark_run_start(seq, period)
+
+    def _mark_run_start(self, seq: int, period: float):
+        """A run's tick 0 read up frame `seq`; its ticks are `period` s apart."""
+        s = self.standin
+        before = int(self._frame_host[seq])  # host frames before tick 0's write
+        exact = before >= 0
+        if not exact:  # a frame this stand-in never sent: count from now
+            before = self._host_frames
+        t0 = float(self._frame_t[seq]) if exact else s.plant.t
+        self._start_reply = self._replies - (self.bridge.seq - seq) % SEQ_SPAN
+        if s.config.fault_clock == "run":  # a new run: its faults begin again
+            # The run's time is its ticks, one host frame each, not the plant's: a loop that
+            # skips deadlines stays on its own clock. The registers latched after host write
+            # n (the run's tick n) go out with the answer to write n + 1 and are read at tick
+            # n + 2: that is their time on the run's clock.
+            s.faults.follow(lambda: (self._host_frames - before + 1) * period, t0)
+            self._unreported = set(range(len(s.config.faults)))
+        self.run_start = {"event": "run_start", "t": t0, "seq": seq, "exact": exact,
+                          "period_s": period, "received_t": s.plant.t,
+                          "fault_clock": s.config.fault_clock}
+        if self.events is not None:
+            self.events.write(self.run_start)
 
     def _begun(self):
         """After a tick: the injected faults that began in it, reported once each."""
@@ -262,7 +286,7 @@ class StandInServer:
             t = self.standin.plant.t
             self.fault_reports.append({"event": "fault", "index": i,
                                        "fault": plan.faults[i].to_text(), "t": t,
-                                       "run_t": t - plan.origin_s, "seq": None,
+                                       "run_t": plan.run_time(t), "seq": None,
                                        "frames": None})
 
     def _frame_went(self, seq: int):

@@ -75,6 +75,7 @@ TIERS = {
     "test_run_free.py": "cli",
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
+    "test_run_faults.py": "cli",
 }
 
 

@@ -598,8 +598,9 @@ def free_parts(setup: dict, connection: dict, duration_s: float | None = None,
     rig = rig_from_connection(connection)
     io = open_rig_io(rig, connection, period_s=s.period_s,
                      **safety_profile(profile).cia402_options())
+    control = connection.get("control")
     try:
-        clock = SimFaultClock(connection["control"]) if connection.get("control") else None
+        clock = SimFaultClock(control, s.period_s) if control else None
     except ValueError as exc:
         io.close()
         raise SetupInvalid([("connection.control", str(exc))]) from None
