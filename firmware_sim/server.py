@@ -188,7 +188,7 @@ class StandInServer:
         """Run the rig in real time until `stop` is set."""
         period = self.links.period_s
         lines = [ln for ln in (self.bridge_line, self.chain_line) if ln is not None]
-        fds = [ln.master for ln in lines] + [self.control.fileno()]
+        fds = [ln.master for ln in lines]
         next_tick = time.monotonic() + period
         if self.events is not None:
             self.events.write({"event": "start", "t": self.standin.plant.t, "period_s": period,
@@ -230,7 +230,6 @@ class StandInServer:
                 if self.fault_reports and self.fault_reports[-1]["seq"] is None:
                     self._frame_went(self.bridge.seq)
         self.bridge_line.flush(now)
-        self._control()
         if self.chain_line is not None:
             data = self.chain_line.receive(now)
             if data:
@@ -300,6 +299,7 @@ class StandInServer:
 
     def _tick(self):
         s = self.standin
+        self._control()  # once a tick: the mark is exact however late it is taken
         if self.bridge.watchdog(s.plant.t):
             s.set_dac(np.zeros(N_DAC, dtype=np.int64))
         s.tick()

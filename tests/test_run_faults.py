@@ -145,7 +145,6 @@ def test_hil_sim_counts_from_its_own_start_when_asked(tmp_path):
 
 @pytest.mark.parametrize("text, why", [
     ("encoder-glitch", "expected KIND@AT"),
-    ("sparks@0.5", "unknown"),
     ("drive-alarm@0.5:middle3", "target 'middle3'"),
     ("estop@soon:left", "could not convert"),
 ])

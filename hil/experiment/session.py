@@ -527,7 +527,7 @@ class RunSession:
         period = self.setup.period_s
         if self.mode == "lockstep":
             return injected_faults(trace, self.faults, period_s=period)
-        connection = self.sim.connection if self.sim is not None else self.connection
+        connection = (self.sim.connection if self.sim is not None else self.connection) or {}
         planned = connection.get("faults") or []
         clock = (connection.get("control") or {}).get("fault_clock")
         events = connection.get("events")

@@ -7,6 +7,11 @@ drivers.connect.open_rig_io); then runs the plant free on its own clock until SI
 SIGTERM. `hil.standin.SimProcess` starts it as a
 child process from Python, with `--parent-pid`: then it ignores the terminal's signals (its
 parent stops it after the loop's safe stop) and exits PARENT_GRACE_S after its parent died.
+
+`--fault` times count from the tick 0 of the run that drives it (`--fault-clock run`, the
+default: the run marks its tick 0 on the control socket of the connection line, and nothing
+begins before), or from this process's start (`--fault-clock standin`); docs/wire.md "Fault
+injection".
 """
 
 import argparse
