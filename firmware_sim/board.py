@@ -466,6 +466,21 @@ class StandIn:
         return BoardSample(self._seq, self.frame_counters.copy(), self.frame_adc.copy(),
                            self._status)
 
+    def answer(self) -> BoardSample:
+        """The registers a host frame is answered with now (a copy): the last tick's latch
+        with the injected faults due by now, drive alarms raised included. A stand-in
+        process answers between its ticks, and on the run's clock (which counts the host's
+        frames) a fault may come due between them; asked at the latch's own time, this is
+        `last`."""
+        if not self.faults.faults:
+            return self.last
+        counters, adc = self._counters.copy(), self._adc.copy()
+        self._sensor_faults(counters, adc)
+        self._inject_drive_alarms()
+        self._alarm_bits = self._alarm_outputs()
+        status = self._alarm_bits | self._enabled_arms() << STATUS_ENABLE_BIT0
+        return BoardSample(self._seq, counters, adc, status)
+
     def enabled(self, arm: int) -> bool:
         """The arm's enable input (e-stop chain closed), after injected faults."""
         return self.enable_input[arm] and not (self.faults.faults and self.faults.active(

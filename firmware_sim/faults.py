@@ -10,9 +10,11 @@ plan's origin; no duration: until the end of the run), for example
     encoder-glitch@1.5:right1=800  the Right shoulder's counter slips by 800 counts
 
 Each part of the stand-in asks `FaultPlan.active(kind, t, target)` at its own plant time t.
-The plan's origin is where AT counts from (FAULT_CLOCKS): the stand-in's power-up (`standin`,
-origin 0) or the run's tick 0 (`run`: no fault is active until the run marks its tick 0 with
-`start(origin_s)`, the plant time of the registers that tick read).
+The plan's clock is what AT counts from (FAULT_CLOCKS): the stand-in's power-up (`standin`,
+plant time from 0) or the run's tick 0 (`run`: no fault is active until the run marks its
+tick 0; in process with `start(origin_s)`, the plant time of the registers that tick read,
+in a stand-in process with `follow(run_time, origin_s)`, the run's time counted in its
+frames, firmware_sim.server).
 """
 
 from collections.abc import Callable

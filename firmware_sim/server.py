@@ -19,7 +19,8 @@ The control socket (a UDP port on 127.0.0.1, `control` in the connection) takes 
 datagrams from the host. `{"op": "run_start", "seq": U, "period_s": T}` says a run's tick 0
 read the I/O bridge's up frame U and its ticks are T apart: the faults on the `run` clock
 then count the run's time in host frames (one per tick) after the one U answered, not in
-plant time, so a loop that skips deadlines keeps its faults on its ticks. The stand-in keeps
+plant time, so a loop that skips deadlines keeps its faults on its ticks, and each host
+frame is answered with the faults due by then (StandIn.answer). The stand-in keeps
 what each up frame of the last 65536 answered, so the mark is exact however late the
 datagram comes (a fault due before it came begins when it comes). The mark of another run
 (another U) starts the faults again on its clock. Each fault's beginning is reported with
@@ -148,6 +149,9 @@ class StandInServer:
         self._frame_host = np.full(SEQ_SPAN, -1, dtype=np.int64)
         self._host_frames = 0
         self._last_ack: int | None = None
+        # What a tick makes goes out with the answer to the host's next frame: during a tick
+        # the run's clock reads one frame ahead (_mark_run_start).
+        self._ahead = 0
         self._replies = 0  # up frames sent, not wrapped
         self._start_reply = 0  # the number of the up frame the run's tick 0 read
         self.run_start: dict | None = None  # the run's tick 0, once marked
@@ -221,7 +225,9 @@ class StandInServer:
                 self._last_ack = ack
             for codes in good:
                 s.set_dac(codes)
-                last = s.last
+                if self._unreported and s.faults.origin_s is not None:
+                    self._begun()
+                last = s.answer()
                 self.bridge_line.send(self.bridge.reply(last.counters, last.adc, last.status,
                                                         s.plant.t), now)
                 self._frame_t[self.bridge.seq] = s.plant.t  # the registers' latch time
@@ -247,7 +253,7 @@ class StandInServer:
                 msg = json.loads(data)
                 seq = int(msg["seq"]) % SEQ_SPAN if msg.get("op") == "run_start" else None
                 period = float(msg.get("period_s", self.links.period_s))
-            except (ValueError, TypeError, KeyError):
+            except (ValueError, TypeError, KeyError, AttributeError):
                 seq = None
             if seq is None or not period > 0 or (self.run_start is not None
                                                  and self.run_start["seq"] == seq):
@@ -265,10 +271,10 @@ class StandInServer:
         self._start_reply = self._replies - (self.bridge.seq - seq) % SEQ_SPAN
         if s.config.fault_clock == "run":  # a new run: its faults begin again
             # The run's time is its ticks, one host frame each, not the plant's: a loop that
-            # skips deadlines stays on its own clock. The registers latched after host write
-            # n (the run's tick n) go out with the answer to write n + 1 and are read at tick
-            # n + 2: that is their time on the run's clock.
-            s.faults.follow(lambda: (self._host_frames - before + 1) * period, t0)
+            # skips deadlines stays on its own clock. The answer to host write n (the run's
+            # tick n) is read at tick n + 1: that is its time on the run's clock; what a tick
+            # after write n makes goes out with the answer to write n + 1 (`_ahead`).
+            s.faults.follow(lambda: (self._host_frames - before + self._ahead) * period, t0)
             self._unreported = set(range(len(s.config.faults)))
         self.run_start = {"event": "run_start", "t": t0, "seq": seq, "exact": exact,
                           "period_s": period, "received_t": s.plant.t,
@@ -277,7 +283,8 @@ class StandInServer:
             self.events.write(self.run_start)
 
     def _begun(self):
-        """After a tick: the injected faults that began in it, reported once each."""
+        """The injected faults that have begun by now (after a tick, before an answer),
+        reported once each."""
         plan = self.standin.faults
         mask = plan.active_mask(self.standin.plant.t)
         for i in sorted(k for k in self._unreported if mask >> k & 1):
@@ -302,10 +309,12 @@ class StandInServer:
         self._control()  # once a tick: the mark is exact however late it is taken
         if self.bridge.watchdog(s.plant.t):
             s.set_dac(np.zeros(N_DAC, dtype=np.int64))
+        self._ahead = 1
         s.tick()
-        self.ticks += 1
         if self._unreported and s.faults.origin_s is not None:
             self._begun()
+        self._ahead = 0
+        self.ticks += 1
         if self.events is not None:
             self._report()
 
