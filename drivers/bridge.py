@@ -163,6 +163,12 @@ class BridgeBoard(BoardTransport):
                 return self._frame
             # No frame to fall back on yet (the first exchange): send again.
 
+    @property
+    def next_seq(self) -> int:
+        """The seq the next frame down will carry (a stand-in told the run's tick 0 by it
+        counts the run's ticks in the host's frames)."""
+        return (self._seq + 1) & 0xFFFF
+
     def refresh(self) -> BoardFrame | None:
         """The answer to the last frame sent when it missed the exchange's budget and has
         come since; None otherwise (nothing new, or already taken). Never waits."""

@@ -16,19 +16,21 @@ SYNC / heartbeat and quick stops, the run's tick 0 and each injected fault as it
 a summary at exit. docs/wire.md lists them.
 
 The control socket (a UDP port on 127.0.0.1, `control` in the connection) takes JSON
-datagrams from the host. `{"op": "run_start", "seq": U, "period_s": T}` says a run's tick 0
-read the I/O bridge's up frame U and its ticks are T apart: the faults on the `run` clock
-then count the run's time in host frames (one per tick) after the one U answered, not in
-plant time, so a loop that skips deadlines keeps its faults on its ticks, and each host
-frame is answered with the faults due by then (StandIn.answer). The stand-in keeps
-what each up frame of the last 65536 answered, so the mark is exact however late the
-datagram comes (a fault due before it came begins when it comes). The mark of another run
+datagrams from the host. `{"op": "run_start", "seq": U, "host_seq": S, "period_s": T}` says a
+run's tick 0 read the I/O bridge's up frame U and wrote host frame S (without S: the one
+after the frame U answered, which a stale U makes early) and its ticks are T apart: the
+faults on the `run` clock then count the run's time in host frames (one per tick) from S,
+not in plant time, so a loop that skips deadlines keeps its faults on its ticks, and each host
+frame is answered with the faults due by then (StandIn.answer). The mark is
+exact however late the datagram comes (the frames are counted by their seq; a fault due
+before it came begins when it comes). The mark of another run
 (another U) starts the faults again on its clock. Each fault's beginning is reported with
 the seq of the first up frame sent after it and its number after U (`frames`), which the
 run's trace (`rig.seq`) turns into the tick that read it.
 """
 
 import json
+import math
 import os
 import select
 import socket
@@ -253,21 +255,30 @@ class StandInServer:
                 msg = json.loads(data)
                 seq = int(msg["seq"]) % SEQ_SPAN if msg.get("op") == "run_start" else None
                 period = float(msg.get("period_s", self.links.period_s))
+                host_seq = None if msg.get("host_seq") is None else int(msg["host_seq"])
             except (ValueError, TypeError, KeyError, AttributeError):
                 seq = None
             if seq is None or not period > 0 or (self.run_start is not None
                                                  and self.run_start["seq"] == seq):
                 continue  # not a mark, or this run's again
-            self._mark_run_start(seq, period)
+            self._mark_run_start(seq, period, host_seq)
 
-    def _mark_run_start(self, seq: int, period: float):
-        """A run's tick 0 read up frame `seq`; its ticks are `period` s apart."""
+    def _mark_run_start(self, seq: int, period: float, host_seq: int | None):
+        """A run's tick 0 read up frame `seq` and wrote host frame `host_seq` (None: the
+        one after the frame `seq` answered); its ticks are `period` s apart."""
         s = self.standin
-        before = int(self._frame_host[seq])  # host frames before tick 0's write
-        exact = before >= 0
-        if not exact:  # a frame this stand-in never sent: count from now
-            before = self._host_frames
-        t0 = float(self._frame_t[seq]) if exact else s.plant.t
+        if host_seq is not None:  # its number: from the last frame's, back or on (signed)
+            offset = (host_seq - (self._last_ack or 0)) % SEQ_SPAN
+            offset -= SEQ_SPAN if offset >= SEQ_SPAN // 2 else 0
+            before, exact = self._host_frames + offset - 1, self._last_ack is not None
+        else:  # tick 0 read an answer to the frame before its own (a stale one: earlier)
+            before = int(self._frame_host[seq])
+            exact = before >= 0
+            if not exact:  # a frame this stand-in never sent: count from now
+                before = self._host_frames
+        t0 = float(self._frame_t[seq])  # the registers tick 0 read: their plant time
+        if math.isnan(t0):
+            t0 = s.plant.t
         self._start_reply = self._replies - (self.bridge.seq - seq) % SEQ_SPAN
         if s.config.fault_clock == "run":  # a new run: its faults begin again
             # The run's time is its ticks, one host frame each, not the plant's: a loop that
@@ -276,7 +287,8 @@ class StandInServer:
             # after write n makes goes out with the answer to write n + 1 (`_ahead`).
             s.faults.follow(lambda: (self._host_frames - before + self._ahead) * period, t0)
             self._unreported = set(range(len(s.config.faults)))
-        self.run_start = {"event": "run_start", "t": t0, "seq": seq, "exact": exact,
+        self.run_start = {"event": "run_start", "t": t0, "seq": seq, "host_seq": host_seq,
+                          "exact": exact,
                           "period_s": period, "received_t": s.plant.t,
                           "fault_clock": s.config.fault_clock}
         if self.events is not None:

@@ -173,17 +173,18 @@ def fault_reports(events_path: str) -> tuple[dict | None, list[dict]]:
 
 class SimFaultClock:
     """The run's clock of a stand-in process's faults: `mark(seq)` at tick 0 sends its
-    control socket (`control` of its connection line) the seq of the up frame tick 0 read
-    and the run's period (s); the stand-in counts the run's time in the host frames since
-    the one that frame answered and reports each fault's beginning in its events
-    (firmware_sim.server). A datagram that cannot be sent is
-    an OSError, which faults the run at tick 0 (tick_exception): the faults asked for
-    would never begin."""
+    control socket (`control` of its connection line) the seq of the up frame tick 0 read,
+    the run's period (s) and, with `next_host_seq` (the bridge driver's `next_seq`), the
+    seq of tick 0's own frame down; the stand-in counts the run's time in the host frames
+    from that one and reports each fault's beginning in its events (firmware_sim.server). A
+    datagram that cannot be sent is an OSError, which faults the run at tick 0
+    (tick_exception): the faults asked for would never begin."""
 
     traced = False  # the stand-in process reports its faults in its events
 
-    def __init__(self, control: dict, period_s: float):
+    def __init__(self, control: dict, period_s: float, next_host_seq=None):
         self.period_s = float(period_s)
+        self._next_host_seq = next_host_seq
         try:
             self.address = (str(control["host"]), int(control["port"]))
         except (TypeError, KeyError, ValueError):
@@ -193,8 +194,10 @@ class SimFaultClock:
         self._socket.setblocking(False)
 
     def mark(self, seq: int):
-        self._socket.sendto(json.dumps({"op": "run_start", "seq": int(seq),
-                                        "period_s": self.period_s}).encode(), self.address)
+        msg = {"op": "run_start", "seq": int(seq), "period_s": self.period_s}
+        if self._next_host_seq is not None:  # tick 0's own frame down, whatever it read
+            msg["host_seq"] = int(self._next_host_seq())
+        self._socket.sendto(json.dumps(msg).encode(), self.address)
 
     def close(self):
         self._socket.close()

@@ -598,9 +598,10 @@ def free_parts(setup: dict, connection: dict, duration_s: float | None = None,
     rig = rig_from_connection(connection)
     io = open_rig_io(rig, connection, period_s=s.period_s,
                      **safety_profile(profile).cia402_options())
-    control = connection.get("control")
+    control, board = connection.get("control"), io.board
+    next_host_seq = (lambda: board.next_seq) if hasattr(board, "next_seq") else None
     try:
-        clock = SimFaultClock(control, s.period_s) if control else None
+        clock = SimFaultClock(control, s.period_s, next_host_seq) if control else None
     except ValueError as exc:
         io.close()
         raise SetupInvalid([("connection.control", str(exc))]) from None
