@@ -19,20 +19,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.rig import RigDescription
 from hil.loop.trace_file import load_trace
+from hil.maths.kinematics import rig_kinematics
 from hil.standin import SimProcess, fault_reports
 
 pytestmark = pytest.mark.timeout(300)
 
 ROOT = Path(__file__).resolve().parent.parent
-# A small slow move (tests/test_run_claim.py): on a loaded machine a free run's stalls then
-# stay far below any velocity limit, and the glitch's step stands out of the arm's own.
+# The arms hold where the stand-in powers up (the end-effectors at the home pose): a free
+# run's stalls on a loaded machine then read as no motion at all (a stall during a move reads
+# as a velocity spike), and the glitch's step is the only one in the angle.
+HOME_X = [[float(v) for v in kin.fk(q)]
+          for kin, q in zip(rig_kinematics(), RigDescription().home_pose(), strict=True)]
 SETUP_DATA = {
     "name": "faults on the run's clock",
     "period_s": 0.001,
     "controller": {"kind": "three-part", "M": 20.0, "K": 1280.0, "B": 320.0},
-    "phases": [{"name": "nudge", "duration_s": 1.5, "left": [-0.15, 0.23],
-                "right": [0.15, 0.23], "tolerance_m": 0.01}],
+    "phases": [{"name": "hold", "duration_s": 1.5, "left": HOME_X[0], "right": HOME_X[1],
+                "tolerance_m": 0.01}],
 }
 GLITCH_COUNTS = 800
 GLITCH = f"encoder-glitch@0.5:left1={GLITCH_COUNTS}"
