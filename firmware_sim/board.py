@@ -156,7 +156,9 @@ class StandInConfig:
     # natural frequencies are 270 and 876 Hz (Table D-3). Off unless asked for.
     vibration_amplitude: float = 0.0
     vibration_hz: float = 270.0
-    faults: tuple[Fault, ...] = ()  # firmware_sim.faults; times in plant time
+    faults: tuple[Fault, ...] = ()  # firmware_sim.faults; times in plant time from the clock's
+    # origin: "standin" its power-up, "run" the run's tick 0 (StandIn.start_run_clock)
+    fault_clock: str = "standin"
     can_channel: str = "standin"  # python-can virtual channel of the CiA-402 drives
 
 
@@ -298,7 +300,7 @@ class StandIn:
         self.plant = DualArmPlant(self.config.plant)
         cfg = self.config
         self._rng = np.random.default_rng(cfg.seed)
-        self.faults = FaultPlan(cfg.faults)
+        self.faults = FaultPlan.on_clock(cfg.faults, cfg.fault_clock)
         on_nsk = [w for w in cfg.joints if w.drive == "nsk"]
         if len(on_nsk) > MAX_NSK_JOINTS or len(cfg.accels) > N_ADC:
             raise ValueError(f"the board takes at most {MAX_NSK_JOINTS} joints on NSK drives "
@@ -399,6 +401,13 @@ class StandIn:
                 return self.drives[(w.arm, w.joint)]
         raise KeyError(f"no drive at axis {axis}")
 
+    def start_run_clock(self):
+        """The run's tick 0 reads the registers latched now (lockstep: the host steps the
+        plant one period per tick): the faults of a plan on the `run` clock count from the
+        plant's present time (on the `standin` clock nothing changes)."""
+        if self.config.fault_clock == "run":
+            self.faults.start(self.plant.t)
+
     def close(self):
         """Take the CiA-402 drives off the CAN bus (nothing else holds resources)."""
         if self.can_network is not None:
@@ -456,6 +465,21 @@ class StandIn:
         """The registers of the last frame (a copy)."""
         return BoardSample(self._seq, self.frame_counters.copy(), self.frame_adc.copy(),
                            self._status)
+
+    def answer(self) -> BoardSample:
+        """The registers a host frame is answered with now (a copy): the last tick's latch
+        with the injected faults due by now, drive alarms raised included. A stand-in
+        process answers between its ticks, and on the run's clock (which counts the host's
+        frames) a fault may come due between them; asked at the latch's own time, this is
+        `last`."""
+        if not self.faults.faults:
+            return self.last
+        counters, adc = self._counters.copy(), self._adc.copy()
+        self._sensor_faults(counters, adc)
+        self._inject_drive_alarms()
+        self._alarm_bits = self._alarm_outputs()
+        status = self._alarm_bits | self._enabled_arms() << STATUS_ENABLE_BIT0
+        return BoardSample(self._seq, counters, adc, status)
 
     def enabled(self, arm: int) -> bool:
         """The arm's enable input (e-stop chain closed), after injected faults."""

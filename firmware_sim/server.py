@@ -12,12 +12,28 @@ for `hil sim`), it writes one JSON line per event, every time in plant time (the
 own clock, which a stall of the machine stops along with the plant, so the figures do not
 depend on the VM's timing): the bridge watchdog's trips with the last good host frame before
 them, the plant's state at fixed plant times after a trip, the CiA-402 drives' faults, lost
-SYNC / heartbeat and quick stops, and a summary at exit. docs/wire.md lists them.
+SYNC / heartbeat and quick stops, the run's tick 0 and each injected fault as it begins, and
+a summary at exit. docs/wire.md lists them.
+
+The control socket (a UDP port on 127.0.0.1, `control` in the connection) takes JSON
+datagrams from the host. `{"op": "run_start", "seq": U, "host_seq": S, "period_s": T}` says a
+run's tick 0 read the I/O bridge's up frame U and wrote host frame S (without S: the one
+after the frame U answered, which a stale U makes early) and its ticks are T apart: the
+faults on the `run` clock then count the run's time in host frames (one per tick) from S,
+not in plant time, so a loop that skips deadlines keeps its faults on its ticks, and each host
+frame is answered with the faults due by then (StandIn.answer). The mark is
+exact however late the datagram comes (the frames are counted by their seq; a fault due
+before it came begins when it comes). The mark of another run
+(another U) starts the faults again on its clock. Each fault's beginning is reported with
+the seq of the first up frame sent after it and its number after U (`frames`), which the
+run's trace (`rig.seq`) turns into the tick that read it.
 """
 
 import json
+import math
 import os
 import select
+import socket
 import sys
 import threading
 import time
@@ -39,6 +55,8 @@ EVENTS_ENV = "HIL_SIM_EVENTS"  # `hil sim`'s events file when LinkConfig.events_
 # reported: long enough for the joints to coast to rest on their friction.
 AFTER_TRIP_S = (0.5, 1.0, 2.0, 3.0)
 REST_RAD_S = 1e-3  # every |qd| below this: the plant is at rest
+SEQ_SPAN = 1 << 16  # the bridge's up frame seq wraps here
+CONTROL_HOST = "127.0.0.1"  # the control socket's address: the host is on this machine
 
 
 class CanServer(RemoteServer):
@@ -123,6 +141,25 @@ class StandInServer:
         self._can_drives = [d for d in s.drives.values() if isinstance(d, Cia402Drive)]
         self._trips_seen = self.bridge.trips
         self._after = None  # the watchdog trip being followed: what the plant did since
+        self.control = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.control.bind((CONTROL_HOST, 0))
+        self.control.setblocking(False)
+        # Plant time (s) of the registers each up frame carried, by its seq (run_start).
+        self._frame_t = np.full(SEQ_SPAN, np.nan)
+        # The host frames received so far (not wrapped: their seq gaps counted) when each up
+        # frame was sent, by its seq; -1: not sent.
+        self._frame_host = np.full(SEQ_SPAN, -1, dtype=np.int64)
+        self._host_frames = 0
+        self._last_ack: int | None = None
+        # What a tick makes goes out with the answer to the host's next frame: during a tick
+        # the run's clock reads one frame ahead (_mark_run_start).
+        self._ahead = 0
+        self._replies = 0  # up frames sent, not wrapped
+        self._start_reply = 0  # the number of the up frame the run's tick 0 read
+        self.run_start: dict | None = None  # the run's tick 0, once marked
+        # Each injected fault's beginning: {index, fault, t, run_t, seq}, seq once a frame went.
+        self.fault_reports: list[dict] = []
+        self._unreported = set(range(len(config.faults)))
 
     def connection(self) -> dict:
         """Everything a host needs to connect (the JSON line `hil sim` prints)."""
@@ -147,6 +184,8 @@ class StandInServer:
                            "host": host, "port": port,
                            "nodes": sorted(w.axis for w in s.config.joints
                                            if w.drive == "cia402")}
+        host, port = self.control.getsockname()[:2]
+        info["control"] = {"host": host, "port": port, "fault_clock": s.config.fault_clock}
         if self.events is not None:
             info["events"] = self.events.path
         return info
@@ -180,11 +219,24 @@ class StandInServer:
         s = self.standin
         data = self.bridge_line.receive(now)
         if data:
-            for codes in self.bridge.receive(data, s.plant.t):
+            good = self.bridge.receive(data, s.plant.t)
+            if good:  # the host's frames, the ones it sent and this one lost included
+                ack = self.bridge.ack
+                self._host_frames += 1 if self._last_ack is None else (
+                    (ack - self._last_ack) % SEQ_SPAN)
+                self._last_ack = ack
+            for codes in good:
                 s.set_dac(codes)
-                last = s.last
+                if self._unreported and s.faults.origin_s is not None:
+                    self._begun()
+                last = s.answer()
                 self.bridge_line.send(self.bridge.reply(last.counters, last.adc, last.status,
                                                         s.plant.t), now)
+                self._frame_t[self.bridge.seq] = s.plant.t  # the registers' latch time
+                self._frame_host[self.bridge.seq] = self._host_frames
+                self._replies += 1
+                if self.fault_reports and self.fault_reports[-1]["seq"] is None:
+                    self._frame_went(self.bridge.seq)
         self.bridge_line.flush(now)
         if self.chain_line is not None:
             data = self.chain_line.receive(now)
@@ -192,11 +244,88 @@ class StandInServer:
                 self.chain_line.send(self._chain_faults(s.chain.receive(data)), now)
             self.chain_line.flush(now)
 
+    def _control(self):
+        """Take the host's datagrams on the control socket (module docstring)."""
+        while True:
+            try:
+                data = self.control.recv(4096)
+            except BlockingIOError:
+                return
+            try:
+                msg = json.loads(data)
+                seq = int(msg["seq"]) % SEQ_SPAN if msg.get("op") == "run_start" else None
+                period = float(msg.get("period_s", self.links.period_s))
+                host_seq = None if msg.get("host_seq") is None else int(msg["host_seq"])
+            except (ValueError, TypeError, KeyError, AttributeError):
+                seq = None
+            if seq is None or not period > 0 or (self.run_start is not None
+                                                 and self.run_start["seq"] == seq):
+                continue  # not a mark, or this run's again
+            self._mark_run_start(seq, period, host_seq)
+
+    def _mark_run_start(self, seq: int, period: float, host_seq: int | None):
+        """A run's tick 0 read up frame `seq` and wrote host frame `host_seq` (None: the
+        one after the frame `seq` answered); its ticks are `period` s apart."""
+        s = self.standin
+        if host_seq is not None:  # its number: from the last frame's, back or on (signed)
+            offset = (host_seq - (self._last_ack or 0)) % SEQ_SPAN
+            offset -= SEQ_SPAN if offset >= SEQ_SPAN // 2 else 0
+            before, exact = self._host_frames + offset - 1, self._last_ack is not None
+        else:  # tick 0 read an answer to the frame before its own (a stale one: earlier)
+            before = int(self._frame_host[seq])
+            exact = before >= 0
+            if not exact:  # a frame this stand-in never sent: count from now
+                before = self._host_frames
+        t0 = float(self._frame_t[seq])  # the registers tick 0 read: their plant time
+        if math.isnan(t0):
+            t0 = s.plant.t
+        self._start_reply = self._replies - (self.bridge.seq - seq) % SEQ_SPAN
+        if s.config.fault_clock == "run":  # a new run: its faults begin again
+            # The run's time is its ticks, one host frame each, not the plant's: a loop that
+            # skips deadlines stays on its own clock. The answer to host write n (the run's
+            # tick n) is read at tick n + 1: that is its time on the run's clock; what a tick
+            # after write n makes goes out with the answer to write n + 1 (`_ahead`).
+            s.faults.follow(lambda: (self._host_frames - before + self._ahead) * period, t0)
+            self._unreported = set(range(len(s.config.faults)))
+        self.run_start = {"event": "run_start", "t": t0, "seq": seq, "host_seq": host_seq,
+                          "exact": exact,
+                          "period_s": period, "received_t": s.plant.t,
+                          "fault_clock": s.config.fault_clock}
+        if self.events is not None:
+            self.events.write(self.run_start)
+
+    def _begun(self):
+        """The injected faults that have begun by now (after a tick, before an answer),
+        reported once each."""
+        plan = self.standin.faults
+        mask = plan.active_mask(self.standin.plant.t)
+        for i in sorted(k for k in self._unreported if mask >> k & 1):
+            self._unreported.discard(i)
+            t = self.standin.plant.t
+            self.fault_reports.append({"event": "fault", "index": i,
+                                       "fault": plan.faults[i].to_text(), "t": t,
+                                       "run_t": plan.run_time(t), "seq": None,
+                                       "frames": None})
+
+    def _frame_went(self, seq: int):
+        """Up frame `seq` is the first sent since these faults began: their report is whole
+        (`frames`: up frames after the one the run's tick 0 read)."""
+        for r in self.fault_reports:
+            if r["seq"] is None:
+                r["seq"], r["frames"] = seq, self._replies - self._start_reply
+                if self.events is not None:
+                    self.events.write(r)
+
     def _tick(self):
         s = self.standin
+        self._control()  # once a tick: the mark is exact however late it is taken
         if self.bridge.watchdog(s.plant.t):
             s.set_dac(np.zeros(N_DAC, dtype=np.int64))
+        self._ahead = 1
         s.tick()
+        if self._unreported and s.faults.origin_s is not None:
+            self._begun()
+        self._ahead = 0
         self.ticks += 1
         if self.events is not None:
             self._report()
@@ -241,7 +370,11 @@ class StandInServer:
             a["next"] += 1
 
     def close(self):
+        self.control.close()
         if self.events is not None:
+            for r in self.fault_reports:
+                if r["seq"] is None:  # begun after the host's last frame
+                    self.events.write(r)
             self.events.write({"event": "exit", "t": self.standin.plant.t, "ticks": self.ticks,
                                "late_ticks": self.late_ticks, "lost_s": self.lost_s,
                                "trips": self.bridge.trips})

@@ -11,7 +11,8 @@ folder is one (so that a later overwrite may remove a run's own files, and nothi
     trace.flight.htr    the flight record, after a fault (hil.loop.flight_record)
     sim-rig.json        the rig description a `hil sim` started for the run powers up with
     connection.json     the links of a free run (the JSON line `hil sim` prints, or a rig's)
-    sim-events.jsonl    the events of a `hil sim` started for the run (its watchdog's trips)
+    sim-events.jsonl    the events of a `hil sim` started for the run (its watchdog's trips, its
+                        tick 0 and each injected fault's beginning; firmware_sim.server)
 """
 
 import json

@@ -7,6 +7,11 @@ drivers.connect.open_rig_io); then runs the plant free on its own clock until SI
 SIGTERM. `hil.standin.SimProcess` starts it as a
 child process from Python, with `--parent-pid`: then it ignores the terminal's signals (its
 parent stops it after the loop's safe stop) and exits PARENT_GRACE_S after its parent died.
+
+`--fault` times count from the tick 0 of the run that drives it (`--fault-clock run`, the
+default: the run marks its tick 0 on the control socket of the connection line, and nothing
+begins before), or from this process's start (`--fault-clock standin`); docs/wire.md "Fault
+injection".
 """
 
 import argparse
@@ -23,6 +28,7 @@ from drivers.rig import CAN_REMOTE_PERIOD_S, RigDescription
 from hil.safety.processes import ignore_terminal_signals, parent_alive
 from hil.safety.profiles import PROFILES, VM
 from hil.standin import (
+    FAULT_CLOCKS,
     FAULT_KINDS,
     LinkConfig,
     open_server,
@@ -59,6 +65,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-friction", action="store_true", help="frictionless joints")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@AT[+DUR][:TARGET][=V]",
                    help="inject a fault (repeatable); --list-faults shows the kinds")
+    p.add_argument("--fault-clock", choices=FAULT_CLOCKS, default="run",
+                   help="what a fault's AT counts from: run (default) the tick 0 of the run "
+                        "driving this stand-in (the run marks it on the control socket; no "
+                        "fault begins before), standin this process's start")
     p.add_argument("--list-faults", action="store_true", help="print the fault kinds and exit")
     p.add_argument("--bridge-baudrate", type=int, help="model the bridge link's byte time")
     p.add_argument("--bridge-latency", type=float, default=0.0, help="bridge link latency, s")
@@ -116,7 +126,8 @@ def main(argv=None) -> int:
         faults = parse_faults(args.fault)
         config = standin_config(rig, plant_config(friction=not args.no_friction),
                                 antialias_r_ohm=args.antialias_r_ohm, seed=args.seed,
-                                noise=not args.no_noise, faults=faults)
+                                noise=not args.no_noise, faults=faults,
+                                fault_clock=args.fault_clock)
         links = LinkConfig(period_s=args.period, watchdog_s=watchdog,
                            bridge_baudrate=args.bridge_baudrate,
                            bridge_latency_s=args.bridge_latency,
@@ -127,6 +138,10 @@ def main(argv=None) -> int:
     except (OSError, ValueError) as exc:
         print(f"hil sim: {exc}", file=sys.stderr)
         return 2
+    if faults:
+        print(f"hil sim: faults {', '.join(f.to_text() for f in faults)} counted from "
+              + ("the tick 0 of the run that drives this stand-in" if args.fault_clock == "run"
+                 else "this stand-in's start"), file=sys.stderr, flush=True)
     stop = threading.Event()
     # A child stops on its parent's SIGTERM only; the terminal's signals are the parent's.
     stop_signals = [signal.SIGTERM] + ([signal.SIGINT] if args.parent_pid is None else [])
