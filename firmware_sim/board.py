@@ -340,6 +340,7 @@ class StandIn:
                                          self._nsk, 0.0))
         self._supervise_cia402(self.plant.q, self.plant.qd, 0.0)
         self.enable_input = [True, True]
+        self._log = None  # log_outputs' writer
         self._dac, self._tau_cmd = board["dac"], board["tau_cmd"]
         self._filter = AntiAliasFilter(cfg.antialias_r_ohm, cfg.antialias_c_farad,
                                        cfg.plant.rate_hz, len(cfg.accels))
@@ -387,6 +388,33 @@ class StandIn:
                                w.origin_counts, self.faults, w.name)
         return DriveModel(tau_max=tau_max, qd_max=qd_max, counts_per_rev=w.counts_per_rev,
                           table=self._drive_table, row=on_nsk.index(w))
+
+    # -- what reaches the drives, as events ------------------------------------------------
+    def log_outputs(self, write):
+        """Report what reaches the drives to `write(event dict)`: each NSK drive's servo
+        switching on or off (`servo`, also when an alarm drops it), and the DAC outputs going
+        to all zero after a tick that held a command (`dac_zero`). Each event has the plant
+        time `t`, the stand-in's frame counter `frame_seq` (a lockstep host reads it as
+        `rig.seq`), the DAC codes, the plant's applied torque over the last tick `tau` (N m)
+        and its joint speeds `qd` (rad/s), [arm, joint]."""
+        self._log = write
+        self._dac_live = bool(np.any(self._dac))
+        for w in self.config.joints:
+            if w.drive == "nsk":
+                self.drives[(w.arm, w.joint)].on_servo = (
+                    lambda d, on, w=w: write(self._output_event(
+                        "servo", joint=w.name, axis=w.axis, on=on)))
+
+    def _output_event(self, kind: str, **fields) -> dict:
+        p = self.plant
+        return {"event": kind, "t": p.t, "frame_seq": self._seq, **fields,
+                "dac": self._dac.tolist(), "tau": p.tau.tolist(), "qd": p.qd.tolist()}
+
+    def _watch_dac(self):
+        live = bool(np.any(self._dac))
+        if self._dac_live and not live:
+            self._log(self._output_event("dac_zero"))
+        self._dac_live = live
 
     # -- the drive chain ------------------------------------------------------------------
     def drive(self, arm: int, joint: int) -> DriveModel:
@@ -443,6 +471,8 @@ class StandIn:
     def _tick_frame(self):
         self.step(self.period_s)  # its compiled tick latches the frame's registers
         self._frame()
+        if self._log is not None:
+            self._watch_dac()
 
     def _frame(self):
         """The frame's injected sensor faults, status word and seq (after the latch)."""

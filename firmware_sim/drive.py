@@ -220,13 +220,18 @@ class DriveModel:
         self.position_gain = 10.0  # 1/s, servo lock
         self.velocity_gain = tau_max / 9.0  # N m s/rad, servo lock
 
+    on_servo = None  # called (drive, on) when the servo switches (the stand-in's events)
+
     def __setattr__(self, name, value):
         # A set-up value is kept as it was set (the chain reads it back in its own type) and
         # mirrored into the row, where the compiled rules read it.
         column = SET_UP_COLUMNS.get(name)
         if column is not None:
             self._table[self._row, column] = value
+        was = self.__dict__.get(name)
         object.__setattr__(self, name, value)
+        if name == "servo_on" and self.on_servo is not None and bool(was) != bool(value):
+            self.on_servo(self, bool(value))
 
     def __repr__(self):
         set_up = ", ".join(f"{name}={getattr(self, name)!r}" for name in SET_UP_COLUMNS)

@@ -12,7 +12,10 @@ for `hil sim`), it writes one JSON line per event, every time in plant time (the
 own clock, which a stall of the machine stops along with the plant, so the figures do not
 depend on the VM's timing): the bridge watchdog's trips with the last good host frame before
 them, the plant's state at fixed plant times after a trip, the CiA-402 drives' faults, lost
-SYNC / heartbeat and quick stops, and a summary at exit. docs/wire.md lists them.
+SYNC / heartbeat and quick stops, the NSK drives' servo switching and the DACs going to zero
+(StandIn.log_outputs), and a summary at exit. docs/wire.md lists them. The in-process
+stand-in of a lockstep run writes the same servo and DAC events to HIL_SIM_EVENTS
+(hil.standin.open_lockstep).
 """
 
 import json
@@ -120,6 +123,8 @@ class StandInServer:
         self.lost_s = 0.0
         path = self.links.events_path or os.environ.get(EVENTS_ENV) or None
         self.events = EventLog(path) if path else None
+        if self.events is not None:
+            s.log_outputs(self.events.write)
         self._can_drives = [d for d in s.drives.values() if isinstance(d, Cia402Drive)]
         self._trips_seen = self.bridge.trips
         self._after = None  # the watchdog trip being followed: what the plant did since

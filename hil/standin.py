@@ -27,8 +27,8 @@ from firmware_sim.faults import FAULT_KINDS as FAULT_KINDS  # re-exported for hi
 from firmware_sim.faults import Fault, parse_fault
 from firmware_sim.links import bridge_line, chain_line
 from firmware_sim.plant import PlantConfig, StringPayload
+from firmware_sim.server import EVENTS_ENV, EventLog, StandInServer
 from firmware_sim.server import LinkConfig as LinkConfig  # re-exported for hil.tools.sim
-from firmware_sim.server import StandInServer
 from hil.safety.processes import children_shielded
 
 
@@ -78,9 +78,13 @@ def open_lockstep(rig: RigDescription, config: StandInConfig | None = None,
 
     wire=False: direct calls (fastest). wire=True: the NSK protocol and the bridge's frames
     on in-process byte streams, through the same host drivers as the stand-in process and
-    the rig. Joints on CiA-402 drives always go over python-can's virtual bus.
+    the rig. Joints on CiA-402 drives always go over python-can's virtual bus. With
+    HIL_SIM_EVENTS set, the stand-in writes its servo and DAC events there (StandIn.log_outputs).
     """
     standin = StandIn(config or standin_config(rig), period_s=period_s)
+    events = os.environ.get(EVENTS_ENV)
+    if events:  # what reaches the drives, as `hil sim` reports it (firmware_sim.server)
+        standin.log_outputs(EventLog(events).write)
     if wire:
         board = BridgeBoard(bridge_line(standin))
         chain = NskChain(chain_line(standin)) if standin.chain is not None else None

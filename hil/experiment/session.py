@@ -55,6 +55,7 @@ from hil.experiment.summary import fault_of, run_line, summarize
 from hil.loop import shm
 from hil.loop.commands import CommandClient
 from hil.loop.core import Loop, LoopConfig
+from hil.loop.estop import raise_estop
 from hil.loop.recorder import RecorderProcess, Trace, load_trace
 from hil.loop.ring import FIXED_COLUMNS, RingReader
 from hil.outcome import FaultCode, RunState
@@ -277,6 +278,19 @@ class RunSession:
         except (IllegalStateMove, TimeoutError) as exc:
             self._log(f"stop ({by}) not taken: {exc}")
             return None
+
+    def estop(self) -> bool:
+        """Raise the loop's e-stop flag (hil.loop.estop, not a command): the run faults
+        `estop_request` from the loop's next tick, zero torque, drives disabled, also while
+        configuring or armed. Always accepted; False only when there is no loop to stop (not
+        started yet, or its segments are gone)."""
+        if self.loop is None:
+            return False
+        try:
+            raise_estop(self.loop.names["estop"])
+        except FileNotFoundError:
+            return False
+        return True
 
     def request_stop(self, by: str):
         """Ask for a stop from a signal handler: it only records `by`; the waiting thread

@@ -11,7 +11,13 @@ A status other than OK ends the run safely: zero torque is written from that tic
 faulted with the code, the detail and the tick (FINISHED instead ends it `done`), and
 everything published so far stays in the ring. An exception in step, read or write is turned
 into a fault the same way; nothing escapes the loop. A stop command ends the run `stopped`,
-with the command's `by` (default "user") as `stopped_by`.
+with the command's `by` (default "user") as `stopped_by`: while running or held, the run goes
+to `stopping`, where the pose holder holds the pose where the stop came until the arms are at
+rest or the profile's bound has passed (hil.loop.stopping), then zero torque and servo off;
+while armed, zero torque and servo off at once.
+
+The e-stop flag (hil.loop.estop, a segment of its own, not a command) is read every tick and
+while configuring and armed: once raised the run faults `estop_request` from that tick.
 
 A `watch_recorder` command with the recorder's `pid` makes the loop check, about every
 RECORDER_CHECK_S, that the recorder lives (hil.safety.processes.ProcessWatch: one system call,
@@ -27,12 +33,14 @@ import numpy as np
 
 from hil.loop import shm
 from hil.loop.commands import LoopCommands
+from hil.loop.estop import W_RAISED, EStopFlag
 from hil.loop.flight_record import write_flight_record
 from hil.loop.params import ParamSchedule, group_from_message
 from hil.loop.parts import LoopParts, Status
 from hil.loop.rig_signals import RigSignals, torque_reason
 from hil.loop.ring import FLAG_HELD, FLAG_LATE, FLAG_OVERRUN, FLAG_SKIPPED, TraceRing
 from hil.loop.states import IllegalTransition, RunState, RunStateMachine
+from hil.loop.stopping import StopToRest
 from hil.loop.symbols import SymbolTable
 from hil.loop.timing import Pacer, Realtime, RealtimeReport, RealtimeRequest, RunGuard, freeze_heap
 from hil.loop.trigger import Trigger, TriggerConfig
@@ -64,6 +72,11 @@ class LoopConfig:
     max_stale_s: float = 0.005  # ... and that frame this old (s), when its age is known
     max_lost_frames_in_row: int | None = 20  # frames missing from the bridge's sequence
     heartbeat_periods: int = 3  # a CiA-402 drive's heartbeat missing this many periods
+    # A stop while running or held: the pose holder brings the arms to rest for at most
+    # stop_to_rest_s; at rest is every joint below rest_speed_rad_s (rad/s) for rest_dwell_s.
+    stop_to_rest_s: float = 1.0
+    rest_speed_rad_s: float = 0.02
+    rest_dwell_s: float = 0.05
     parent_pid: int | None = None  # interrupted (parent_lost) once this process is gone
     flight_record_path: str | None = None  # where a fault writes the last seconds of the ring
     flight_record_s: float = 5.0
@@ -115,7 +128,8 @@ class LoopResult:
     transitions: list = field(default_factory=list)
     realtime: dict = field(default_factory=dict)
     configure: dict = field(default_factory=dict)
-    safe_stop: str = ""  # after a fault: what the safe stop did, or why it failed
+    safe_stop: str = ""  # after a fault or a stop's way to rest: what the safe stop did
+    stop: dict = field(default_factory=dict)  # a stop's way to rest (hil.loop.stopping)
     flight_record: dict = field(default_factory=dict)  # hil.loop.flight_record's summary
 
     def to_dict(self) -> dict:
@@ -124,12 +138,13 @@ class LoopResult:
 
 def segment_names(prefix: str) -> dict[str, str]:
     """The shared-memory names of one loop's segments."""
-    return {k: f"{prefix}_{k}" for k in ("sym", "ring", "cap", "cmd")}
+    return {k: f"{prefix}_{k}" for k in ("sym", "ring", "cap", "cmd", "estop")}
 
 
 class Loop:
-    """One run of a controller on a rig. Its segments are named `{prefix}_sym`, `_ring`, `_cap`
-    and `_cmd` (a fresh prefix when none is given); `close(unlink=True)` removes them."""
+    """One run of a controller on a rig. Its segments are named `{prefix}_sym`, `_ring`, `_cap`,
+    `_cmd` and `_estop` (a fresh prefix when none is given); `close(unlink=True)` removes
+    them."""
 
     def __init__(self, parts: LoopParts, config: LoopConfig | None = None,
                  prefix: str | None = None, meta: dict | None = None):
@@ -155,6 +170,9 @@ class Loop:
         self.ring = TraceRing.create(names["ring"], table, cfg.ring_capacity, cfg.period_s, meta)
         self.trigger = Trigger(table, cfg.capture_rows, names["cap"])
         self.commands = LoopCommands(names["cmd"])
+        self.estop = EStopFlag.create(names["estop"])
+        self._to_rest = StopToRest(cfg.period_s, cfg.stop_to_rest_s, cfg.rest_speed_rad_s,
+                                   cfg.rest_dwell_s)
         self.params = ParamSchedule(table, self.controller.validate)
         self.pacer = Pacer(cfg.period_s, cfg.paced, cfg.spin_s)
         self.duration_ticks = (None if cfg.duration_s is None
@@ -184,7 +202,10 @@ class Loop:
         self._i_nover = t.add("loop.overruns", description="ticks whose compute exceeded T")
         self._i_skipped = t.add("loop.skipped", description="deadlines skipped after late "
                                                             "ticks so far")
-        self._i_held = t.add("loop.held", description="1 while held")
+        self._i_held = t.add("loop.held", description="1 while the pose holder drives the "
+                                                      "run: held, or stopping")
+        self._i_speed = t.add("loop.stop_speed", "rad/s", description="while stopping: the "
+                              "fastest joint's speed over the last 10 ms (0 otherwise)")
         self._i_fault = t.add("loop.fault", description="0, or the run's fault as "
                                                         "hil.outcome.FaultCode.index")
 
@@ -214,6 +235,7 @@ class Loop:
         io = self.io
         self._apply_realtime()
         try:
+            self._check_estop()
             self._warmup(io.read())
             report["drives"] = {str(k): v for k, v in io.configure().items()}
             self._m = io.start()
@@ -223,6 +245,12 @@ class Loop:
             pose = self.controller.start_pose
             if pose is not None:
                 report["start_move"] = self._move_to(np.asarray(pose, dtype=np.float64))
+            self._check_estop()
+        except EStopRequested as exc:
+            self._safe_zero()
+            self.state.fault(FaultCode.ESTOP_REQUEST, str(exc))
+            self._end_preparation()
+            return report
         except Exception as exc:  # any failure of the set-up faults the run
             self._safe_zero()
             self.state.fault(FaultCode.CONFIGURING, f"{type(exc).__name__}: {exc}")
@@ -230,6 +258,11 @@ class Loop:
             return report
         self.state.move(RunState.ARMED, reason="configured")
         return report
+
+    def _check_estop(self):
+        """EStopRequested once the e-stop flag is raised (outside the ticks)."""
+        if self.estop.raised:
+            raise EStopRequested(self.estop.detail())
 
     def _apply_realtime(self):
         if self.config.realtime is not None and self._rt is None:
@@ -246,6 +279,9 @@ class Loop:
     def _keep_alive(self):
         """One period's command while armed: the pose holder's on the pose the start move
         reached, else zero torque; a rig that cannot take it faults the run."""
+        if self.estop.raised:  # the caller makes the safe stop
+            self.state.fault(FaultCode.ESTOP_REQUEST, "armed: " + self.estop.detail())
+            return
         try:
             m = self.io.read()
             tau = self._zero
@@ -269,6 +305,7 @@ class Loop:
         self.pacer.start()
         for k in range(n_total):
             self.pacer.wait(k)
+            self._check_estop()
             m = self.io.read()
             tau, status = self.holder.step(k, m)
             if status != Status.OK or torque_reason(tau):
@@ -359,7 +396,10 @@ class Loop:
         # The per-tick path looks names up locally (attribute and global lookups are a
         # measurable share of a tick that costs a few microseconds in all).
         OK, FINISHED = Status.OK, Status.FINISHED
-        sm, HELD = self.state, RunState.HELD
+        sm, HELD, STOPPING = self.state, RunState.HELD, RunState.STOPPING
+        estop, i_raised = self.estop.words, W_RAISED
+        to_rest = self._to_rest
+        i_speed = self._i_speed
         wait, paced = pacer.wait, pacer.paced
         i_fault = self._i_fault
         duration = self.duration_ticks
@@ -381,14 +421,18 @@ class Loop:
                 params.apply_due(tick)
                 if params.events:
                     self._send_events()
-            held = sm.state is HELD
+            state = sm.state
+            stopping = state is STOPPING
+            held = stopping or state is HELD  # the pose holder drives this tick
             published = False
             try:
                 m = io.read()
                 self._m = m
                 sig.publish(m)
-                fault = (checks.check(m) or parent_lost(ppid)
-                         or deadline.check(lateness))
+                fault = ((FaultCode.ESTOP_REQUEST, self.estop.detail()) if estop[i_raised]
+                         else checks.check(m) or parent_lost(ppid) or deadline.check(lateness))
+                if stopping:
+                    values[i_speed] = to_rest.step(m.q)
                 if fault is None and not tick % every and self._recorder is not None \
                         and self._recorder.ended():
                     fault = (FaultCode.RECORDER_LOST, f"the trace recorder (pid "
@@ -461,12 +505,14 @@ class Loop:
                 status, code = Status.FAULT, FaultCode.DEADLINE
                 detail = f"{late_row} ticks late in a row"
                 break
-            tick += 1
-            if duration is not None and tick >= duration:
-                tick -= 1  # ran to its end, even if a stop came with the last tick
+            if stopping and to_rest.ended is not None:  # at rest, or the bound has passed
+                stopped = True
                 break
-            if self._stop:
-                tick, stopped = tick - 1, True
+            tick += 1
+            # Ran to its end, even if a stop came with the last tick; a stop already on its
+            # way to rest goes on to rest.
+            if duration is not None and tick >= duration and not stopping:
+                tick -= 1
                 break
         self._end = (status, code, detail, stopped)
         return tick, [n_late, n_over, max_c * 1e-3, sum_c * 1e-3 / (tick + 1), skipped]
@@ -517,8 +563,10 @@ class Loop:
             if not sm.can(RunState.STOPPING):
                 raise IllegalTransition(sm.state, RunState.STOPPING)
             self._stop, self._stopped_by = True, by
-            if sm.state is RunState.ARMED:
-                sm.move(RunState.STOPPING, tick, "stop command")
+            if sm.state is not RunState.ARMED:  # moving: to rest with the pose holder first
+                self.holder.hold_at(self._m.q)
+                self._to_rest.begin(tick, self._m.q)
+            sm.move(RunState.STOPPING, tick, "stop command")
             return {"ok": True}
         if op == "watch_recorder":  # from now on the recorder's death faults the run
             pid = msg.get("pid")
@@ -555,8 +603,10 @@ class Loop:
                 self.safe_stop = self._safe_zero() or "zero torque, drives disabled"
             else:
                 if sm.state is not RunState.STOPPING:
-                    sm.move(RunState.STOPPING, tick, "stop command" if stopped else
-                            "finished" if status == Status.FINISHED else "duration reached")
+                    sm.move(RunState.STOPPING, tick, "finished" if status == Status.FINISHED
+                            else "duration reached")
+                elif stopped and self._to_rest.ended is not None:
+                    self.safe_stop = self._to_rest.sentence()
                 err = self._safe_zero()
                 if err:
                     sm.fault(FaultCode.SAFE_STOP, err, tick)
@@ -576,7 +626,8 @@ class Loop:
             transitions=[{"tick": t.tick, "from": t.source.label, "to": t.target.label,
                           "reason": t.reason} for t in sm.history],
             realtime=self.realtime_report.to_dict(), configure=self.configure_report,
-            safe_stop=self.safe_stop or "", flight_record=self.flight_record or {})
+            safe_stop=self.safe_stop or "", flight_record=self.flight_record or {},
+            stop={} if self._to_rest.begun_at is None else self._to_rest.report())
         self.commands.reply({"event": "ended", "state": sm.state.label, "ticks": self.ring.head,
                              "fault": fault, "fault_detail": sm.fault_detail,
                              "fault_tick": sm.fault_tick, "stopped_by": sm.stopped_by})
@@ -612,13 +663,17 @@ class Loop:
             self._recorder.close()
         if self._parts.close is not None:
             self._parts.close()
-        for part in (self.ring, self.trigger, self.commands):
+        for part in (self.ring, self.trigger, self.commands, self.estop):
             if unlink:
                 part.unlink()
             part.close()
         if unlink:
             self.table.unlink()
         self.table.close()
+
+
+class EStopRequested(Exception):
+    """The e-stop flag was found raised outside the ticks (configuring, armed)."""
 
 
 def _part_fault(part, status) -> tuple[FaultCode, str]:

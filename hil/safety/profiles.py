@@ -40,6 +40,19 @@ LOCKSTEP_TIME = ("proposal: off; in lockstep the stand-in's time advances only w
 LOCKSTEP_NOT_SET = ("not set by the profile: the in-process stand-in has no watchdog (a host "
                     "frame is what makes its time pass) and its drives keep the drivers' "
                     "defaults")
+STOP_TO_REST = ("proposal: the pose holder (appendix C's joint PD at the worst-case inertia, "
+                "settling time 0.25 s, damping 0.9) stops a joint at the monitor's speed limit "
+                "(17 rad/s, joint 1) within the drives' 88.2 N m in about 0.3 s; 1 s is four "
+                "settling times: an arm still moving then is held moving by something else (a "
+                "push, a drive not following), and zero torque is the safer end")
+REST_SPEED = ("proposal: 0.02 rad/s (1.1 deg/s), 20 times the one-count resolution of the "
+              "loop's 10 ms speed window on joint 1 (614400 counts/rev): above the counters' "
+              "quantisation, and slow enough that the joint coasts a fraction of a degree on "
+              "zero torque")
+REST_DWELL = ("proposal: 50 ms, ten times max_stale_s: the speed stays below rest_speed_rad_s "
+              "longer than sensing may go stale before a stop takes it for rest")
+AS_RIG = ("as `rig`: the plant is the rig's, and lockstep's time is the plant's, so the same "
+          "value means the same plant time")
 
 
 NOT_SET = "not set"
@@ -55,6 +68,7 @@ class Limit:
     where: str
     meaning: str
     none: str = "off"
+    looser: str = "higher"  # which way a value allows more: "higher" or "lower"
 
 
 LIMITS = (
@@ -109,6 +123,9 @@ class SafetyProfile:
     consumer_timeout_s: float | None
     sync_timeout_s: float | None
     bridge_watchdog_s: float | None
+    stop_to_rest_s: float
+    rest_speed_rad_s: float
+    rest_dwell_s: float
     sources: tuple  # (limit key, source) for every key of LIMITS
 
     def value(self, key: str):
@@ -134,7 +151,7 @@ class SafetyProfile:
             mine, theirs = self.value(limit.key), other.value(limit.key)
             if limit.key == "late_tolerance_s" or theirs is None:
                 continue  # flags only; or nothing to loosen
-            if mine is None or mine > theirs:
+            if mine is None or (mine < theirs if limit.looser == "lower" else mine > theirs):
                 out.append(limit.key)
         return out
 
@@ -144,7 +161,7 @@ RIG = SafetyProfile(
     max_late_ms=20.0, late_tolerance_s=None, max_late_in_row=None,
     max_lost_frames=5, max_stale_s=0.005, max_lost_frames_in_row=20,
     heartbeat_s=0.05, heartbeat_periods=3, consumer_timeout_s=0.15, sync_timeout_s=0.02,
-    bridge_watchdog_s=0.02,
+    bridge_watchdog_s=0.02, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.05,
     sources=(
         ("max_late_ms", LIBFRANKA),
         ("late_tolerance_s", FLAG_ONLY),
@@ -163,6 +180,9 @@ RIG = SafetyProfile(
                            "20 ms when the host's SYNC stops"),
         ("bridge_watchdog_s", "proposal after libfranka: 20 ms without host frames; the "
                               "bridge's firmware must be built with it"),
+        ("stop_to_rest_s", STOP_TO_REST),
+        ("rest_speed_rad_s", REST_SPEED),
+        ("rest_dwell_s", REST_DWELL),
     ))
 
 LOCKSTEP = SafetyProfile(
@@ -170,7 +190,7 @@ LOCKSTEP = SafetyProfile(
     max_late_ms=None, late_tolerance_s=None, max_late_in_row=None,
     max_lost_frames=5, max_stale_s=0.1, max_lost_frames_in_row=20,
     heartbeat_s=None, heartbeat_periods=3, consumer_timeout_s=None, sync_timeout_s=None,
-    bridge_watchdog_s=None,
+    bridge_watchdog_s=None, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.05,
     sources=(
         ("max_late_ms", LOCKSTEP_TIME),
         ("late_tolerance_s", FLAG_ONLY),
@@ -184,6 +204,9 @@ LOCKSTEP = SafetyProfile(
         ("consumer_timeout_s", LOCKSTEP_NOT_SET),
         ("sync_timeout_s", LOCKSTEP_NOT_SET),
         ("bridge_watchdog_s", LOCKSTEP_NOT_SET),
+        ("stop_to_rest_s", AS_RIG),
+        ("rest_speed_rad_s", AS_RIG),
+        ("rest_dwell_s", AS_RIG),
     ))
 
 VM = SafetyProfile(
@@ -191,7 +214,7 @@ VM = SafetyProfile(
     max_late_ms=100.0, late_tolerance_s=None, max_late_in_row=None,
     max_lost_frames=5, max_stale_s=0.1, max_lost_frames_in_row=20,
     heartbeat_s=0.1, heartbeat_periods=3, consumer_timeout_s=0.5, sync_timeout_s=0.1,
-    bridge_watchdog_s=0.05,
+    bridge_watchdog_s=0.05, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.1,
     sources=(
         ("max_late_ms", TODAY + ": 100 ms passes the 25-50 ms stalls of a shared VM "
                                 "(docs/bench.md)"),
@@ -207,6 +230,11 @@ VM = SafetyProfile(
         ("consumer_timeout_s", TODAY + " (5 host periods)"),
         ("sync_timeout_s", TODAY),
         ("bridge_watchdog_s", TODAY + " (hil sim's default)"),
+        ("stop_to_rest_s", "as `rig` (" + STOP_TO_REST.removeprefix("proposal: ") + "); a "
+                           "stall spends part of it, as it does on a rig"),
+        ("rest_speed_rad_s", "as `rig`"),
+        ("rest_dwell_s", "proposal: 100 ms, twice the 25-50 ms stalls this profile passes: a "
+                         "stalled stand-in's frozen angles are not taken for rest"),
     ))
 
 PROFILES = {p.name: p for p in (RIG, LOCKSTEP, VM)}
