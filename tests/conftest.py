@@ -73,6 +73,7 @@ TIERS = {
     "test_run_cli.py": "cli",
     "test_run_examples.py": "cli",
     "test_run_free.py": "cli",
+    "test_safe_stop.py": "cli",
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
 }

@@ -25,12 +25,12 @@ pytestmark = pytest.mark.timeout(400)
 TAU = ["left.tau1", "left.tau2", "right.tau1", "right.tau2"]
 
 
-def start_run(tmp_path, *args):
-    """`hil run --json --paced` of a 60 s run as a terminal starts a job: in a process group
-    of its own whose parent (this process) is outside it, so the group is not orphaned and a
-    stop signal stops it; its stderr up to the line naming the pids."""
+def start_run(tmp_path, *args, setup=SETUP):
+    """`hil run --json --paced` of a 60 s run of `setup` as a terminal starts a job: in a
+    process group of its own whose parent (this process) is outside it, so the group is not
+    orphaned and a stop signal stops it; its stderr up to the line naming the pids."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil", "run", str(write(tmp_path, SETUP)), "--json", "--paced",
+        [sys.executable, "-m", "hil", "run", str(write(tmp_path, setup)), "--json", "--paced",
          "--duration", "60", "--out", str(tmp_path / "run"), *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env(), cwd=ROOT,
         process_group=0)

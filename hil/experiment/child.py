@@ -97,7 +97,12 @@ def _write_result(path: str | None, result: dict):
 
 def _entry(spec: dict):
     ignore_terminal_signals()
-    sys.exit(loop_main(spec))
+    code = loop_main(spec)
+    # The result is written and every segment closed: nothing is left to finalise but the
+    # interpreter with its compiled kernels, which takes seconds the caller would wait for.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 class LoopProcess:

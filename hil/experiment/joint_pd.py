@@ -54,7 +54,10 @@ class PoseHold(PoseHolder):
     def hold_at(self, q):
         self.target[...] = q
         self._n = 0
+        # The next step's velocity is taken from q: held at the pose of the last tick, a
+        # moving arm is damped from the first step (a stop's way to rest).
         self._vel = BackwardDifference(self.period_s)
+        self._vel.update(q)
 
     def plan_move(self, q0, q1, n_ticks: int, first_tick: int = 0):
         self._q0[...] = q0

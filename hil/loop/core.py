@@ -564,8 +564,12 @@ class Loop:
                 raise IllegalTransition(sm.state, RunState.STOPPING)
             self._stop, self._stopped_by = True, by
             if sm.state is not RunState.ARMED:  # moving: to rest with the pose holder first
-                self.holder.hold_at(self._m.q)
-                self._to_rest.begin(tick, self._m.q)
+                # The pose this tick published, not the measurement the write has already
+                # refreshed: from it the holder's first step and the rest watch take the
+                # arms' speed.
+                q = self.signals.q.copy()
+                self.holder.hold_at(q)
+                self._to_rest.begin(tick, q)
             sm.move(RunState.STOPPING, tick, "stop command")
             return {"ok": True}
         if op == "watch_recorder":  # from now on the recorder's death faults the run

@@ -77,7 +77,8 @@ class PoseHolder(LoopController):
 
     @abstractmethod
     def hold_at(self, q: np.ndarray):
-        """Hold the pose q ([arm, joint] rad) from the next step on."""
+        """Hold the pose q ([arm, joint] rad, a measured one) from the next step on, damping
+        the motion from there."""
 
     @abstractmethod
     def plan_move(self, q0: np.ndarray, q1: np.ndarray, n_ticks: int, first_tick: int = 0):

@@ -116,6 +116,12 @@ def _record_main(ring_name, path, flush_s, stop_event, done_queue, parent_pid):
     summary = record(ring_name, path, flush_s=flush_s, stop_event=stop_event,
                      parent_pid=parent_pid)
     done_queue.put(summary)
+    # The trace is closed and the summary handed over (join_thread: the queue's feeder has
+    # written it): skip the interpreter's finalisation, which takes seconds the run's caller
+    # would wait for.
+    done_queue.close()
+    done_queue.join_thread()
+    os._exit(0)
 
 
 class RecorderProcess:
