@@ -125,7 +125,9 @@ def test_hold_freezes_on_the_current_pose_and_resume_goes_on(prefix):
         300: send("stop", by="service")})
     loop.holder = Scripted(parts.holder, {150: send("bogus"), 200: send("resume")})
     result = loop.run()
-    assert result.state == "stopped" and result.ticks == 301  # stopped after tick 300
+    # Stopped at tick 300, then brought to rest by the pose holder before zero torque.
+    assert result.state == "stopped" and result.ticks > 301 and result.stop["at_rest"]
+    assert result.stop["ticks"] == result.ticks - 301
     assert result.stopped_by == "service" and result.fault is None
     got = client.replies()
     replies = {r["id"]: r for r in got if "ok" in r}
@@ -133,15 +135,16 @@ def test_hold_freezes_on_the_current_pose_and_resume_goes_on(prefix):
     assert "unknown command" in replies[sent["bogus"]]["reason"]
     cols = trace(loop)
     held = (cols["flags"].astype(int) & FLAG_HELD) != 0
-    np.testing.assert_array_equal(np.flatnonzero(held), np.arange(101, 201))
-    assert np.all(cols["loop.held"][101:201] == 1)
+    stopping = np.arange(301, result.ticks)  # the pose holder drives the way to rest too
+    np.testing.assert_array_equal(np.flatnonzero(held), np.r_[np.arange(101, 201), stopping])
+    assert np.all(cols["loop.held"][101:201] == 1) and np.all(cols["loop.held"][stopping] == 1)
     hold_pose = cols["hold.left.q1"][150]
     assert hold_pose == cols["left.q1"][101]  # the newest pose when the hold came in
     assert [(t["from"], t["to"], t["tick"]) for t in result.transitions[3:]] == [
         ("running", "held", 100), ("held", "running", 200), ("running", "stopping", 300),
-        ("stopping", "stopped", 300)]
+        ("stopping", "stopped", result.ticks - 1)]
     ended = [r for r in got if r.get("event") == "ended"]
-    assert ended == [{"event": "ended", "state": "stopped", "ticks": 301, "fault": None,
+    assert ended == [{"event": "ended", "state": "stopped", "ticks": result.ticks, "fault": None,
                       "fault_detail": "", "fault_tick": None, "stopped_by": "service"}]
     loop.close(unlink=True)
 

@@ -76,7 +76,7 @@ class LoopConfig:
     # stop_to_rest_s; at rest is every joint below rest_speed_rad_s (rad/s) for rest_dwell_s.
     stop_to_rest_s: float = 1.0
     rest_speed_rad_s: float = 0.02
-    rest_dwell_s: float = 0.05
+    rest_dwell_s: float = 0.1
     parent_pid: int | None = None  # interrupted (parent_lost) once this process is gone
     flight_record_path: str | None = None  # where a fault writes the last seconds of the ring
     flight_record_s: float = 5.0

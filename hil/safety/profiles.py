@@ -9,7 +9,8 @@ value with its source (documented) or marked as our proposal with its reason. do
 | `vm` | free runs against a stand-in on a small VM (`--rig sim`'s default) | 25-50 ms stalls pass |
 
 Where each value goes: `loop_limits()` into hil.loop.core.LoopConfig (lateness, stale and lost
-frames, the heartbeat check's periods; the loop builds its RigChecks' SafetyLimits from them),
+frames, the heartbeat check's periods, a stop's bound and rest; the loop builds its RigChecks'
+SafetyLimits from them),
 `cia402_options()` into drivers.cia402.Cia402Chain (heartbeat producer and consumer times,
 SYNC timeout) through drivers.connect.open_rig_io, `bridge_watchdog_s` into `hil sim
 --watchdog` (firmware_sim LinkConfig.watchdog_s). A real bridge's watchdog is in its firmware:
@@ -41,18 +42,20 @@ LOCKSTEP_NOT_SET = ("not set by the profile: the in-process stand-in has no watc
                     "frame is what makes its time pass) and its drives keep the drivers' "
                     "defaults")
 STOP_TO_REST = ("proposal: the pose holder (appendix C's joint PD at the worst-case inertia, "
-                "settling time 0.25 s, damping 0.9) stops a joint at the monitor's speed limit "
-                "(17 rad/s, joint 1) within the drives' 88.2 N m in about 0.3 s; 1 s is four "
-                "settling times: an arm still moving then is held moving by something else (a "
+                "settling time 0.25 s, damping 0.9) brings a joint from the monitor's speed "
+                "limit (17 rad/s joint 1, 25 rad/s joint 2), within the drives' 88.2 / 9.8 N m "
+                "and without friction, below the rest speed in 0.7-0.8 s; 1 s covers that "
+                "worst case: an arm still moving then is held moving by something else (a "
                 "push, a drive not following), and zero torque is the safer end")
 REST_SPEED = ("proposal: 0.02 rad/s (1.1 deg/s), 20 times the one-count resolution of the "
               "loop's 10 ms speed window on joint 1 (614400 counts/rev): above the counters' "
               "quantisation, and slow enough that the joint coasts a fraction of a degree on "
               "zero torque")
-REST_DWELL = ("proposal: 50 ms, ten times max_stale_s: the speed stays below rest_speed_rad_s "
-              "longer than sensing may go stale before a stop takes it for rest")
-AS_RIG = ("as `rig`: the plant is the rig's, and lockstep's time is the plant's, so the same "
-          "value means the same plant time")
+REST_DWELL = ("proposal: 100 ms, twenty times rig's max_stale_s and twice the 25-50 ms stalls "
+              "of a shared VM: a reading frozen by stale sensing or a stall is not taken for "
+              "rest; the holder holds meanwhile, so a longer dwell costs only time")
+AS_RIG = ("proposal: as `rig`: the plant is the rig's, and lockstep's time is the plant's, so "
+          "the same value means the same plant time")
 
 
 NOT_SET = "not set"
@@ -99,6 +102,13 @@ LIMITS = (
     Limit("bridge_watchdog_s", "s", "hil sim --watchdog (LinkConfig.watchdog_s); a real "
           "bridge's firmware", "the bridge watchdog: DACs to zero after this long without a "
           "host frame", none=NOT_SET),
+    Limit("stop_to_rest_s", "s", "LoopConfig.stop_to_rest_s (hil.loop.stopping)",
+          "a stop's bound: the pose holder brings the arms to rest for at most this long, "
+          "then zero torque and servo off"),
+    Limit("rest_speed_rad_s", "rad/s", "LoopConfig.rest_speed_rad_s (hil.loop.stopping)",
+          "at rest: every joint slower than this ..."),
+    Limit("rest_dwell_s", "s", "LoopConfig.rest_dwell_s (hil.loop.stopping)",
+          "... for this long in a row (a shorter dwell ends the stop sooner)", looser="lower"),
 )
 LOOP_KEYS = ("max_late_ms", "late_tolerance_s", "max_late_in_row", "max_lost_frames",
              "max_stale_s", "max_lost_frames_in_row", "heartbeat_periods")
@@ -161,7 +171,7 @@ RIG = SafetyProfile(
     max_late_ms=20.0, late_tolerance_s=None, max_late_in_row=None,
     max_lost_frames=5, max_stale_s=0.005, max_lost_frames_in_row=20,
     heartbeat_s=0.05, heartbeat_periods=3, consumer_timeout_s=0.15, sync_timeout_s=0.02,
-    bridge_watchdog_s=0.02, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.05,
+    bridge_watchdog_s=0.02, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.1,
     sources=(
         ("max_late_ms", LIBFRANKA),
         ("late_tolerance_s", FLAG_ONLY),
@@ -190,7 +200,7 @@ LOCKSTEP = SafetyProfile(
     max_late_ms=None, late_tolerance_s=None, max_late_in_row=None,
     max_lost_frames=5, max_stale_s=0.1, max_lost_frames_in_row=20,
     heartbeat_s=None, heartbeat_periods=3, consumer_timeout_s=None, sync_timeout_s=None,
-    bridge_watchdog_s=None, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.05,
+    bridge_watchdog_s=None, stop_to_rest_s=1.0, rest_speed_rad_s=0.02, rest_dwell_s=0.1,
     sources=(
         ("max_late_ms", LOCKSTEP_TIME),
         ("late_tolerance_s", FLAG_ONLY),
@@ -230,11 +240,10 @@ VM = SafetyProfile(
         ("consumer_timeout_s", TODAY + " (5 host periods)"),
         ("sync_timeout_s", TODAY),
         ("bridge_watchdog_s", TODAY + " (hil sim's default)"),
-        ("stop_to_rest_s", "as `rig` (" + STOP_TO_REST.removeprefix("proposal: ") + "); a "
-                           "stall spends part of it, as it does on a rig"),
-        ("rest_speed_rad_s", "as `rig`"),
-        ("rest_dwell_s", "proposal: 100 ms, twice the 25-50 ms stalls this profile passes: a "
-                         "stalled stand-in's frozen angles are not taken for rest"),
+        ("stop_to_rest_s", "proposal: as `rig` (" + STOP_TO_REST.removeprefix("proposal: ")
+                           + "); a stall spends part of it, as it does on a rig"),
+        ("rest_speed_rad_s", "proposal: as `rig`: " + REST_SPEED.removeprefix("proposal: ")),
+        ("rest_dwell_s", REST_DWELL),
     ))
 
 PROFILES = {p.name: p for p in (RIG, LOCKSTEP, VM)}
