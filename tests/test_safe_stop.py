@@ -97,9 +97,10 @@ def test_a_signal_mid_motion_brings_the_arms_to_rest_then_zero_torque(tmp_path, 
     loop = json.loads((run / "loop.json").read_text())
     assert line["state"] == loop["state"] == "stopped" and loop["stopped_by"] == sig.name
     assert loop["stop"]["at_rest"] and "brought to rest" in loop["safe_stop"], loop["safe_stop"]
-    # The prompt is back within about two seconds of the stop's bound (a loaded VM's margin).
+    # The prompt is back within about two seconds of the stop's bound (a loaded VM's margin);
+    # with `hil sim` a few more: that process's own exit comes before the prompt.
     after_loop = exited - os.path.getmtime(run / "loop.json")
-    assert took < profile.stop_to_rest_s + 3.0, (
+    assert took < profile.stop_to_rest_s + (3.0 if rig == "lockstep" else 6.0), (
         f"{took:.1f} s from {sig.name} to the exit, {after_loop:.1f} s after the loop's end")
 
     tr = load_trace(str(run / "trace.htr"))

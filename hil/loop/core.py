@@ -613,6 +613,8 @@ class Loop:
                     self.safe_stop = self._to_rest.sentence()
                 err = self._safe_zero()
                 if err:
+                    if self.safe_stop:  # the way to rest's sentence: the failure replaces it
+                        self.safe_stop = err
                     sm.fault(FaultCode.SAFE_STOP, err, tick)
                 else:
                     sm.end(tick, self._stopped_by if stopped else None)
@@ -631,7 +633,7 @@ class Loop:
                           "reason": t.reason} for t in sm.history],
             realtime=self.realtime_report.to_dict(), configure=self.configure_report,
             safe_stop=self.safe_stop or "", flight_record=self.flight_record or {},
-            stop={} if self._to_rest.begun_at is None else self._to_rest.report())
+            stop=self._to_rest.report() if self._to_rest.ticks else {})
         self.commands.reply({"event": "ended", "state": sm.state.label, "ticks": self.ring.head,
                              "fault": fault, "fault_detail": sm.fault_detail,
                              "fault_tick": sm.fault_tick, "stopped_by": sm.stopped_by})
