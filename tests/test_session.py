@@ -22,6 +22,7 @@ from hil.loop.core import LoopConfig
 from hil.loop.recorder import load_trace, missing_ticks
 from hil.loop.ring import FLAG_HELD, RingReader
 from hil.outcome import RunState
+from hil.safety.profiles import LOCKSTEP
 from hil.tools.vars import main as vars_main
 
 pytestmark = pytest.mark.timeout(300)
@@ -101,7 +102,9 @@ def test_a_user_stop_ends_the_run_stopped_by_the_user(session_run):
     assert session_run["stop"]["ok"]
     assert record["state"] == "stopped" and record["stopped_by"] == "user"
     assert record["ticks"] == len(tr) < 20000 and tr.end["end"] == "closed"
-    assert tr.ticks[-1] <= session_run["stop"]["tick"] + 1
+    # The ticks of the way to rest follow the stop's, within the profile's bound.
+    assert tr.ticks[-1] <= session_run["stop"]["tick"] + 1 + round(
+        LOCKSTEP.stop_to_rest_s / record["period_s"])
 
 
 def test_the_run_directory_is_marked_and_holds_the_run(session_run):
