@@ -94,7 +94,9 @@ def test_hold_and_resume_hold_exactly_the_ticks_between_them(session_run):
     h, r = session_run["hold"]["tick"], session_run["resume"]["tick"]
     assert session_run["hold"]["ok"] and session_run["resume"]["ok"] and h < r
     held = tr.ticks[(tr["flags"].astype(np.int64) & FLAG_HELD) != 0]
-    np.testing.assert_array_equal(held, np.arange(h + 1, r + 1))
+    s = session_run["stop"]["tick"]  # the pose holder drives the stop's way to rest too
+    np.testing.assert_array_equal(held, np.r_[np.arange(h + 1, r + 1),
+                                              np.arange(s + 1, tr.ticks[-1] + 1)])
 
 
 def test_a_user_stop_ends_the_run_stopped_by_the_user(session_run):
