@@ -20,18 +20,21 @@ import time
 
 import numpy as np
 import pytest
+from loop_wrappers import Scripted
 from test_run_cli import SETUP
 from test_run_signals import finish, kill_group, start_run, wait_ticks
 
 from firmware_sim.server import EVENTS_ENV, read_events
 from hil.experiment.child import LoopProcess
+from hil.experiment.demo_parts import lockstep_demo
 from hil.experiment.rundir import RunDirectory
 from hil.experiment.session import RunSession
 from hil.experiment.setup import setup_from_dict
 from hil.loop import shm
-from hil.loop.core import LoopConfig
+from hil.loop.core import Loop, LoopConfig
 from hil.loop.estop import raise_estop
 from hil.loop.recorder import load_trace
+from hil.loop.ring import RingReader
 from hil.loop.symbols import arm_joint_names
 from hil.outcome import RunState
 from hil.safety.profiles import LOCKSTEP, VM
@@ -230,3 +233,37 @@ def test_the_e_stop_while_armed_faults_before_any_tick(tmp_path):
     assert result["safe_stop"] == "zero torque, drives disabled"
     with pytest.raises(FileNotFoundError):  # its segments are gone with the run
         raise_estop(loop.names["estop"])
+
+
+def test_a_fault_on_the_way_to_rest_zeroes_the_torque_at_once(prefix):
+    """The e-stop raised while stopping (in process, on the lockstep stand-in): faulted from
+    the tick it is read, zero torque in that very tick, no rest awaited."""
+    parts = lockstep_demo(seed=7, target_offset=np.array([[0.6, -0.6], [-0.6, 0.6]]))
+    loop = Loop(parts, LoopConfig(**LOCKSTEP.loop_limits(), paced=False, duration_s=3.0),
+                prefix=prefix)
+    client = loop.client()
+
+    def stop(tau, status):
+        client.send("stop", by="user")
+        return tau, status
+
+    def estop(tau, status):
+        raise_estop(loop.names["estop"])  # read from the next tick on
+        return tau, status
+
+    loop.controller = Scripted(parts.controller, {150: stop})
+    loop.holder = Scripted(parts.holder, {170: estop})
+    try:
+        result = loop.run()
+        with RingReader(loop.names["ring"]) as reader:
+            rec = reader.read().records
+            cols = {c: rec[:, i] for i, c in enumerate(reader.columns)}
+    finally:
+        loop.close(unlink=True)
+    assert result.state == "faulted" and result.fault == "estop_request"
+    assert result.fault_tick == 171 and result.ticks == 172
+    assert [t["to"] for t in result.transitions[-2:]] == ["stopping", "faulted"]
+    assert not result.stop["at_rest"] and result.stop["ticks"] == 21
+    tau = np.stack([cols[n] for n in TAU], axis=1)
+    assert np.all(np.abs(tau[151:171]).max(axis=1) > 0) and np.all(tau[171] == 0)
+    assert cols["loop.stop_speed"][170] > LOCKSTEP.rest_speed_rad_s  # still moving
