@@ -5,7 +5,7 @@ speeds in the trace fall below the profile's rest speed), and only then do the s
 go to zero and its drives' servos off, with the plant at rest; a stop whose rest the bound
 cuts short ends stopped all the same, the plant still moving when its torque went. The e-stop
 flag, raised from outside the loop, faults the run `estop_request` and zeroes the torque
-from the next tick, the arms still moving, also while armed.
+from the next tick, the arms still moving, also while armed and on the way to rest.
 
 What reaches the drives comes from the stand-in's events file (HIL_SIM_EVENTS:
 firmware_sim.board.StandIn.log_outputs, the in-process stand-in of lockstep and `hil sim`
