@@ -80,6 +80,7 @@ TIERS = {
     "test_run_feedback.py": "cli",
     "test_run_free.py": "cli",
     "test_run_can.py": "cli",
+    "test_safe_stop.py": "cli",
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
     "test_service_stream.py": "cli",

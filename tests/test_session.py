@@ -22,6 +22,7 @@ from hil.loop.core import LoopConfig
 from hil.loop.recorder import load_trace, missing_ticks
 from hil.loop.ring import FLAG_HELD, RingReader
 from hil.outcome import RunState
+from hil.safety.profiles import LOCKSTEP
 from hil.tools.vars import main as vars_main
 
 pytestmark = pytest.mark.timeout(300)
@@ -93,7 +94,9 @@ def test_hold_and_resume_hold_exactly_the_ticks_between_them(session_run):
     h, r = session_run["hold"]["tick"], session_run["resume"]["tick"]
     assert session_run["hold"]["ok"] and session_run["resume"]["ok"] and h < r
     held = tr.ticks[(tr["flags"].astype(np.int64) & FLAG_HELD) != 0]
-    np.testing.assert_array_equal(held, np.arange(h + 1, r + 1))
+    s = session_run["stop"]["tick"]  # the pose holder drives the stop's way to rest too
+    np.testing.assert_array_equal(held, np.r_[np.arange(h + 1, r + 1),
+                                              np.arange(s + 1, tr.ticks[-1] + 1)])
 
 
 def test_a_user_stop_ends_the_run_stopped_by_the_user(session_run):
@@ -101,7 +104,9 @@ def test_a_user_stop_ends_the_run_stopped_by_the_user(session_run):
     assert session_run["stop"]["ok"]
     assert record["state"] == "stopped" and record["stopped_by"] == "user"
     assert record["ticks"] == len(tr) < 20000 and tr.end["end"] == "closed"
-    assert tr.ticks[-1] <= session_run["stop"]["tick"] + 1
+    # The ticks of the way to rest follow the stop's, within the profile's bound.
+    assert tr.ticks[-1] <= session_run["stop"]["tick"] + 1 + round(
+        LOCKSTEP.stop_to_rest_s / record["period_s"])
 
 
 def test_the_run_directory_is_marked_and_holds_the_run(session_run):
