@@ -17,6 +17,12 @@ calls it), so the sample a tick uses is still the one the bridge latched on rece
 previous tick's command. `max_missed` misses in a row raise DriveTimeoutError once the link
 has also been silent for `max_missed * reply_timeout_s` (without a budget the misses
 themselves take that long; with one, a VM stall of a few tens of ms is not a dead link).
+
+The bridge latches its registers on its own clock and answers a frame at once, so a sample's
+time is that of the host frame it answers: `sample_time` (monotonic s) is the send time of
+the frame the newest answer acks, which the late-taken answer keeps too. Answers skipped as
+late are not lost: after a stall of the bridge it answers every frame it missed at once,
+and only the gaps in its sequence that no answer filled count as lost.
 """
 
 import binascii
@@ -118,6 +124,11 @@ class BridgeBoard(BoardTransport):
         self.last: UpFrame | None = None
         self._frame: BoardFrame | None = None
         self.rx_time: float | None = None  # monotonic time the newest answer was taken
+        self._sent_time = 0.0  # monotonic time the last frame was sent
+        # monotonic send time of the frame the newest answer taken acks: when its sample was
+        # latched, to within the board's period and the line's latency (module docstring)
+        self.sample_time: float | None = None
+        self._late_at_take = 0  # stats["late"] when the last answer was taken
         self.missed_in_row = 0
         # late: answers to an older frame, skipped; missed: exchanges that returned the
         # previous frame; late_taken: of those, answers taken afterwards by refresh().
@@ -142,6 +153,7 @@ class BridgeBoard(BoardTransport):
             deadline = time.monotonic() + wait
             self._seq = (self._seq + 1) & 0xFFFF
             try:
+                self._sent_time = time.monotonic()
                 self._send(encode_down(self._seq, dac_codes))
             except (OSError, serial.SerialException) as exc:
                 raise TransportError(f"{self.name}: write failed: {exc}") from exc
@@ -163,6 +175,10 @@ class BridgeBoard(BoardTransport):
                 return self._frame
             # No frame to fall back on yet (the first exchange): send again.
 
+    @property
+    def late_answers(self) -> int:
+        return self.stats["late"]
+
     def refresh(self) -> BoardFrame | None:
         """The answer to the last frame sent when it missed the exchange's budget and has
         come since; None otherwise (nothing new, or already taken). Never waits."""
@@ -180,10 +196,13 @@ class BridgeBoard(BoardTransport):
         self.missed_in_row = 0
         self._answered = True
         self.rx_time = time.monotonic()
+        self.sample_time = self._sent_time
+        late = self.stats["late"]
         if self.last is not None:
             gap = (up.seq - self.last.seq - 1) & 0xFFFF
             if gap < 0x8000:
-                self.stats["lost"] += gap
+                self.stats["lost"] += max(0, gap - (late - self._late_at_take))
+        self._late_at_take = late
         self.last = up
         self._frame = BoardFrame(seq=up.seq, counters=up.counters, adc=up.adc, status=up.status)
         return self._frame

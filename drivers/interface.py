@@ -26,6 +26,11 @@ class Measurement:
     # While the frame in use is a repeat, how long ago the board's newest answer came (s);
     # 0.0 while frames are fresh; None when the board does not say (lockstep).
     frame_age_s: float | None = None
+    # The time of this sample after the one before it (s): a whole number of control periods
+    # (the periods between the frames the two samples answer; exactly one period per
+    # exchange in lockstep); 0.0 when the frame is the previous one again (no new sample);
+    # None when the rig does not say (one nominal period).
+    sample_dt_s: float | None = None
 
 
 class RigInterface(ABC):

@@ -128,6 +128,9 @@ class RigIO(RigInterface):
         self._timed = hasattr(board, "rx_time")  # the board says when its answers came
         if self._timed:
             self.measurement.frame_age_s = 0.0
+        self._period = board.period_s  # s, the board's sampling clock (None: unknown)
+        self._sample_time = None  # the board's sample_time of the frame in use
+        self._late = 0  # the board's late_answers when the frame in use came
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
         self.clamped = 0  # ticks where a command exceeded a torque limit
         # command_kernel without numba's per-call dispatch (drivers.compiled), while write
@@ -240,6 +243,7 @@ class RigIO(RigInterface):
             else:
                 m = self.measurement
                 m.stale_frames += 1
+                m.sample_dt_s = 0.0
                 if self._timed and self.board.rx_time is not None:
                     m.frame_age_s = time.monotonic() - self.board.rx_time
         return self.measurement
@@ -275,14 +279,32 @@ class RigIO(RigInterface):
 
     def _receive(self, frame: BoardFrame):
         m = self.measurement
-        if self._seq is not None:  # kept as a number: the transport may reuse the frame
+        late, self._late = self._late, self.board.late_answers
+        if self._seq is None:
+            m.sample_dt_s = self._period
+        else:  # kept as a number: the transport may reuse the frame
             gap = (frame.seq - self._seq) % 65536
-            m.lost_frames += max(0, gap - 1)
+            # answers the board skipped as late filled part of the gap: not lost
+            m.lost_frames += max(0, gap - 1 - (self._late - late))
             if gap and self._timed:
                 m.frame_age_s = 0.0
+            m.sample_dt_s = self._sample_dt() if gap else 0.0
+        self._sample_time = getattr(self.board, "sample_time", None)
         self.frame = frame
         m.seq = self._seq = frame.seq
         self._convert()
+
+    def _sample_dt(self) -> float | None:
+        """The time of a new frame's sample after the last one's (s): the whole number of
+        board periods (at least one) nearest the time between the frames they answer; one
+        period when the board does not time its frames; None without a period."""
+        period = self._period
+        if period is None:
+            return None
+        t, last = getattr(self.board, "sample_time", None), self._sample_time
+        if t is None or last is None:
+            return period
+        return period * max(1, round((t - last) / period))
 
     def _convert(self):
         m, f = self.measurement, self.frame

@@ -36,6 +36,12 @@ class BoardTransport(ABC):
     # stop (the bridge's watchdog): the host must then exchange a frame every period, also
     # while it sets the drives up. A lockstep board moves only when exchanged with.
     free_running = False
+    # The board's period (s) when it samples on a known clock, else None: the measurement's
+    # sample time is then a whole number of these (drivers.rig_io.RigIO).
+    period_s: float | None = None
+    # Answers to older frames received and skipped so far (their sequence numbers are not
+    # lost frames): a board that answers within its exchange has none.
+    late_answers = 0
 
     def exchange(self, dac_codes: np.ndarray) -> BoardFrame:
         """Send the DAC codes for the next period; returns the board's newest frame."""
@@ -91,6 +97,7 @@ class LockstepBoard(BoardTransport):
 
     def __init__(self, standin):
         self._standin = standin
+        self.period_s = standin.period_s
         self._frame = BoardFrame(seq=0, counters=standin.frame_counters,
                                  adc=standin.frame_adc, status=0)
 

@@ -166,15 +166,20 @@ class StandInServer:
             if wake > now:
                 select.select(fds, [], [], wake - now)
                 now = time.monotonic()
-            self._serve(now)
-            if now >= next_tick:
-                if now - next_tick > MAX_CATCH_UP_S:
-                    self.lost_s += now - next_tick
-                    next_tick = now
-                elif now - next_tick > period:
+            if now - next_tick > MAX_CATCH_UP_S:
+                self.lost_s += now - next_tick
+                next_tick = now
+            # Every tick due runs before the host is answered: after a stall of this process
+            # its answers then carry the plant at the time they are given, as those of a
+            # board whose clock never stopped (answered first, they would carry the plant of
+            # before the stall, and the ticks caught up after them would reach the host as
+            # a burst of motion in a few of its periods).
+            while now >= next_tick:
+                if now - next_tick > period:
                     self.late_ticks += 1
                 self._tick()
                 next_tick += period
+            self._serve(now)
 
     def _serve(self, now: float):
         s = self.standin
