@@ -25,6 +25,13 @@ commands it reflects: a second difference (q(k) - 2 q(k-1) + q(k-2)) / T^2 of he
 motion is the mean acceleration of the last two periods, so it is paired with
 (a(k-1) + a(k-2)) / 2 (lag = 1.5); an estimate of the last period alone uses a(k-1)
 (lag = 1). The thesis pairs tau(t-1) with qdd(t-1); the half tick matters little at 1 ms.
+
+Samples with their own time: on a repeated sample (dt 0) the estimate holds and so does the
+observer (d, the filter, the predictor's history; its torque is the held signal's); a
+sample n periods after the last steps the filter and the predictor's history over the n
+periods, their input on the line from the last one (hil.maths.filters.biquad_gap,
+hil.control.predictor.push_history_gap; docs/estimation.md). The lagged commands advance
+every tick either way: each is what the arm was driven with over its period.
 """
 
 import numpy as np
@@ -33,8 +40,8 @@ from numba import njit
 from drivers.compiled import Pinned
 from hil.control.impedance import COMP_INERTIA
 from hil.control.packed import field, pack, starts
-from hil.control.predictor import HISTORY, am_predict_correct, push_history
-from hil.maths.filters import biquad_step, butterworth2
+from hil.control.predictor import HISTORY, am_predict_correct, push_history_gap
+from hil.maths.filters import biquad_gap, butterworth2, gap_steps
 from hil.maths.model import N_COEF, constant_mass_matrix, mass_matrix_sym
 
 # Weights of a(k-1), a(k-2) for the estimate's lag (ticks).
@@ -52,24 +59,27 @@ def observer_inertia(c, inertia_on, q2):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def observer_kernel(coef, comp, q, qdd_meas, qdd_c, weights, gain, filt, filt_state,
-                    predict, hist, a_prev, d, delta, delta_used, tau_obs):
+                    predict, hist, a_prev, d, delta, delta_used, tau_obs, steps):
     """One tick of the observer for both arms, state in place.
 
     coef 2xN, comp (3,), q, qdd_meas, qdd_c 2x2; weights (w1, w2) of a(k-1), a(k-2); gain g;
     filt (b1, b2, b3, a2, a3) or an empty array for no filter, filt_state 4x4; predict
-    (bool), hist 4 x HISTORY; a_prev 2x2x2 (a(k-1), a(k-2)). Outputs: d (raw), delta
-    (filtered), delta_used (g times the filtered or predicted value), rad/s^2, tau_obs N m.
+    (bool), hist 4 x HISTORY; a_prev 2x2x2 (a(k-1), a(k-2)); steps: periods since the last
+    sample (0: a repeated one, the signal held). Outputs: d (raw), delta (filtered),
+    delta_used (g times the filtered or predicted value), rad/s^2, tau_obs N m.
     """
     inertia_on = comp[COMP_INERTIA] != 0.0
     for a in range(2):
         for j in range(2):
+            if steps == 0:
+                continue
             i = 2 * a + j
             d[a, j] = weights[0] * a_prev[0, a, j] + weights[1] * a_prev[1, a, j] \
                 - qdd_meas[a, j]
-            y = biquad_step(filt, filt_state[i], d[a, j]) if filt.shape[0] else d[a, j]
+            y = biquad_gap(filt, filt_state[i], d[a, j], steps) if filt.shape[0] else d[a, j]
             delta[a, j] = y
             if predict:
-                push_history(hist[i], y)
+                push_history_gap(hist[i], y, steps)
                 y = am_predict_correct(hist[i])
             delta_used[a, j] = gain * y
         m11, m12, m22 = observer_inertia(coef[a], inertia_on, q[a, 1])
@@ -90,14 +100,15 @@ STATE_FIELDS = (("coef", (2, N_COEF)), ("weights", (2,)), ("filtered", (1,)), ("
 
 
 @njit(cache=True, error_model="numpy")
-def observer_update(s, comp, gain, predict, q, qdd_meas, qdd_c):
-    """observer_kernel on the packed state s (STATE_FIELDS)."""
+def observer_update(s, comp, gain, predict, q, qdd_meas, qdd_c, dt, period):
+    """observer_kernel on the packed state s (STATE_FIELDS), for a sample dt (s) after the
+    last one at the nominal period (s)."""
     filt = field(s, _FILT, (5 if s[_FILTERED] != 0.0 else 0,))
     observer_kernel(field(s, _COEF, (2, N_COEF)), comp, q, qdd_meas, qdd_c,
                     field(s, _WEIGHTS, (2,)), gain, filt, field(s, _FILT_STATE, (4, 4)), predict,
                     field(s, _HIST, (4, HISTORY)), field(s, _A_PREV, (2, 2, 2)),
                     field(s, _D, (2, 2)), field(s, _DELTA, (2, 2)), field(s, _DELTA_USED, (2, 2)),
-                    field(s, _TAU, (2, 2)))
+                    field(s, _TAU, (2, 2)), gap_steps(dt, period))
 
 
 class PerturbationObserver:
@@ -129,6 +140,7 @@ class PerturbationObserver:
         if not filter_hz:
             self.filt = np.zeros(0)
         self.comp = np.asarray(comp, dtype=np.float64)
+        self.period_s = float(period_s)
         self.gain = float(gain)
         self.predictor = bool(predictor)
         # The compiled update without numba's per-call dispatch (drivers.compiled), while
@@ -137,17 +149,20 @@ class PerturbationObserver:
         self._inputs = (None,) * 4
         self._update = observer_update
 
-    def update(self, q, qdd_meas, qdd_c) -> np.ndarray:
+    def update(self, q, qdd_meas, qdd_c, dt_s: float | None = None) -> np.ndarray:
         """Observer torque (N m, [arm, joint]) to add to the controller's for this tick.
 
         q: measured angles; qdd_meas: joint-acceleration estimate (see `lag`); qdd_c: the
-        controller's commanded joint acceleration of this tick (rad/s^2).
+        controller's commanded joint acceleration of this tick (rad/s^2); dt_s: the time of
+        this tick's sample after the last one (s; None: one period; 0: a repeated sample).
         """
+        dt = self.period_s if dt_s is None else float(dt_s)
         comp = self.comp  # an attribute others may replace (hil.experiment.controller)
         s_comp, s_q, s_meas, s_qdd_c = self._inputs
         if q is not s_q or qdd_meas is not s_meas or qdd_c is not s_qdd_c or comp is not s_comp:
             self._update, self._inputs = self._pin.for_args(
                 (comp, q, qdd_meas, qdd_c), self._state, comp, self.gain, self.predictor, q,
-                qdd_meas, qdd_c)
-        self._update(self._state, comp, self.gain, self.predictor, q, qdd_meas, qdd_c)
+                qdd_meas, qdd_c, dt, self.period_s)
+        self._update(self._state, comp, self.gain, self.predictor, q, qdd_meas, qdd_c, dt,
+                     self.period_s)
         return self.tau

@@ -19,6 +19,12 @@ first-order predictor with a large noise gain: the predictor's weights
 (2.651, -2.781, 1.750, -0.760, 0.141) by 4.3, so it is meant for the filtered observer
 signal. We implement it exactly as printed; the tests check eqs 5-79/5-80 by hand
 and the exactness on linear signals, and show the quadratic error.
+
+The history is one sample per period. A sample that comes n periods after the last (a
+stall) enters as the n samples the period would have given on the straight line from the
+last one to it (the newest HISTORY of them): the scheme, exact on lines, then extrapolates
+that line's slope, not n times it; a repeated sample (n = 0) leaves the history as it is
+(docs/estimation.md).
 """
 
 import numpy as np
@@ -54,11 +60,26 @@ def push_history(h, y):
     h[0] = y
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def push_history_gap(h, y, n):
+    """y comes n periods after h[0]: push the samples of those periods on the line from h[0]
+    to y (y last); n = 1 is push_history, n = 0 pushes nothing."""
+    if n == 1:
+        push_history(h, y)
+        return
+    y0 = h[0]
+    for i in range(max(1, n - h.shape[0] + 1), n):
+        push_history(h, y0 + (y - y0) * (i / n))
+    if n > 0:
+        push_history(h, y)
+
+
 @njit(cache=True, error_model="numpy")
-def predictor_block(hist, y, out):
-    """For every channel i: push y[i] into hist[i] and write the one-step-ahead value."""
+def predictor_block(hist, y, out, steps):
+    """For every channel i: push y[i], `steps` periods after the last sample, into hist[i]
+    and write the one-step-ahead value."""
     for i in range(y.shape[0]):
-        push_history(hist[i], y[i])
+        push_history_gap(hist[i], y[i], steps)
         out[i] = am_predict_correct(hist[i])
 
 
@@ -77,7 +98,9 @@ class AdamsMoultonPredictor:
         self.out = np.zeros(self.shape)
         self._out = self.out.reshape(-1)
 
-    def update(self, y) -> np.ndarray:
+    def update(self, y, steps: int = 1) -> np.ndarray:
+        """The prediction one period after the sample y, which came `steps` periods after
+        the last one (hil.maths.filters.gap_steps: 0 for a repeated sample)."""
         self._y[:] = np.asarray(y, dtype=np.float64).reshape(-1)
-        predictor_block(self.history, self._y, self._out)
+        predictor_block(self.history, self._y, self._out, steps)
         return self.out

@@ -6,7 +6,9 @@ X_dd is the sensors' reading less their bias, rotated from link 2's frame to the
 (accel_model.joint_accel_from_accelerometers); qd is the backward difference of the resolver
 angles, as in the thesis's 5.3.3.2; the result goes through the 2nd-order Butterworth of
 3.4.3 (5.5.3.1 filtered methods 1 and 2 alike, 20 Hz in test 1). Near the straight elbow
-(|sin q2| < 1e-3) J has no inverse and the last raw value is held.
+(|sin q2| < 1e-3) J has no inverse and the last raw value is held. qd is over each sample's
+own time; a repeated sample (dt 0) holds the estimate, and across a gap the filter steps
+once per period it spans (hil.maths.filters, docs/estimation.md).
 """
 
 import numpy as np
@@ -15,23 +17,29 @@ from numba import njit
 from hil.estimation.accel_model import joint_accel_from_accelerometers
 from hil.estimation.butterworth import coefficients
 from hil.estimation.ekf_kinematic import G_BX, G_BY, G_L1, G_RX, G_RY, arm_geometry
-from hil.maths.filters import biquad_step
+from hil.maths.filters import biquad_gap, gap_steps
 
 DEFAULT_CUTOFF_HZ = 20.0  # 5.5.3.1, test 1
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def accelerometer_step(G, base_angle, Qprev, count, C, S, raw, q, accel, T, out):
+def accelerometer_step(G, base_angle, Qprev, count, C, S, raw, q, accel, T, out, dt):
     """One tick for every arm: G [arm] geometry rows (l1, r_x, r_y, b_x, b_y); Qprev [arm,
     joint] the last angles; raw [arm, joint] the last unfiltered estimate (held at the
-    singularity); q [arm, joint] rad; accel [arm, (x, y)] m/s^2; out [arm, joint] rad/s^2."""
+    singularity); q [arm, joint] rad, sampled dt (s) after Qprev; accel [arm, (x, y)] m/s^2;
+    out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing."""
+    if count[0] == 0:
+        dt = T
+    elif dt <= 0.0:
+        return
+    steps = gap_steps(dt, T)
     for a in range(q.shape[0]):
         g = G[a]
         if count[0] == 0:
             Qprev[a, 0] = q[a, 0]
             Qprev[a, 1] = q[a, 1]
-        q1d = (q[a, 0] - Qprev[a, 0]) / T
-        q2d = (q[a, 1] - Qprev[a, 1]) / T
+        q1d = (q[a, 0] - Qprev[a, 0]) / dt
+        q2d = (q[a, 1] - Qprev[a, 1]) / dt
         r1, r2 = joint_accel_from_accelerometers(g[G_L1], g[G_RX], g[G_RY], base_angle[a],
                                                  q[a, 0], q[a, 1], q1d, q2d,
                                                  accel[a, 0] - g[G_BX], accel[a, 1] - g[G_BY])
@@ -41,7 +49,7 @@ def accelerometer_step(G, base_angle, Qprev, count, C, S, raw, q, accel, T, out)
         Qprev[a, 0] = q[a, 0]
         Qprev[a, 1] = q[a, 1]
         for j in range(2):
-            out[a, j] = biquad_step(C, S[a, j], raw[a, j])
+            out[a, j] = biquad_gap(C, S[a, j], raw[a, j], steps)
     count[0] = 1
 
 
@@ -67,8 +75,9 @@ class AccelerometerAcceleration:
         self.raw = np.zeros((n_arms, 2))
         self.qdd = np.zeros((n_arms, 2))
 
-    def update(self, q, accel) -> np.ndarray:
-        """Feed angles [arm, joint] (rad) and readings [arm, (x, y)] (m/s^2); returns qdd."""
+    def update(self, q, accel, dt_s: float | None = None) -> np.ndarray:
+        """Feed angles [arm, joint] (rad) and readings [arm, (x, y)] (m/s^2) sampled dt_s (s;
+        None: one period) after the last ones; returns qdd."""
         q = np.asarray(q, dtype=np.float64)
         accel = np.asarray(accel, dtype=np.float64)
         if q.shape != self.qdd.shape or accel.shape != self.qdd.shape:
@@ -76,5 +85,6 @@ class AccelerometerAcceleration:
                              f"and {accel.shape}")
         accelerometer_step(self.geometry, self.base_angle, self._q, self._count,
                            self.coefficients, self._filter, self.raw, q, accel,
-                           self.period_s, self.qdd)
+                           self.period_s, self.qdd,
+                           self.period_s if dt_s is None else float(dt_s))
         return self.qdd

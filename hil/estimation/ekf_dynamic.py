@@ -19,7 +19,9 @@ of eq. 4-18 / I-44 with a parameter row per joint (k for joint 1, n for joint 2)
 (k = phi[0, :6], (n1, n2, n3, n4) = phi[1, (1, 2, 4, 5)]); M need not be symmetric, as
 identified rows are not. Transition over a period with the jerk held:
 x(n+1) = Phi(T) x + Gamma(T) jerk(x, u), Jacobian F = Phi + Gamma djerk/dx, which this module
-derives (jerk_jacobian) in place of the thesis's I-47..I-68. Misprints found there: I-50
+derives (jerk_jacobian) in place of the thesis's I-47..I-68. A sample dt = n T after the last
+is predicted over n such periods (the torque held after the first), a repeated one not at all
+(docs/estimation.md). Misprints found there: I-50
 dmdx2 (sign of the first term), I-51 (dmdx2 for mdx2 in all four entries, 2 k1 for k1 + k2 in
 m22ix2), I-63 dn2x2 (s2 for c2 in the second term), I-58 (the minus sign of e dropped),
 I-70 (T Mdot^-1 twice, the second is T M^-1), I-77 (P propagated with a, not p(n)).
@@ -175,17 +177,23 @@ def ekfd_predict_arm(phi, gam, x, P, tau, tau_prev, Q, work):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def ekfd_step(X, XP, P, NIS, started, Qm, Am, TAU, TAUP, G, PHI, gam, Q, W, P0, work):
+def ekfd_step(X, XP, P, NIS, started, Qm, Am, TAU, TAUP, G, PHI, gam, Q, W, P0, work, steps):
     """One tick for every arm: predict under TAU[arm] (the torque applied over the last
-    period; TAUP the one before), update with z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y),
-    then the one-step prediction XP with TAU held (torque rate zero) for the observer's
-    predictor."""
+    period; TAUP the one before) over `steps` periods (the periods since the last sample:
+    the torque rate in the first, TAU held in the others, as the drives hold it), update
+    with z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y), then the one-step prediction XP with
+    TAU held (torque rate zero) for the observer's predictor. steps = 0 (a repeated sample)
+    changes nothing of a started arm."""
     z = work[3, 4, :4]
     for a in range(X.shape[0]):
         x = X[a]
+        if started[a] and steps == 0:
+            continue
         gather_output(Qm[a], Am[a], z)
         if started[a]:
             ekfd_predict_arm(PHI[a], gam, x, P[a], TAU[a], TAUP[a], Q, work)
+            for _ in range(1, steps):
+                ekfd_predict_arm(PHI[a], gam, x, P[a], TAU[a], TAU[a], Q, work)
         else:
             initialise(x, P[a], z, P0)
             started[a] = 1
@@ -250,10 +258,11 @@ class EkfDynamic(EkfKinematic):
                              self.tau_prev[a], self.Q, self._work)
             self.tau_prev[a] = tau[a]
 
-    def step(self, z, u=None):
-        """The per-tick call with z and the torque u applied over the period just ended."""
+    def step(self, z, u=None, dt_s: float | None = None):
+        """The per-tick call with z, the torque u applied over the period just ended and
+        dt_s (s), the time of z after the last sample (None: one period)."""
         self._tau[:] = self._check_tau(u)
         z = self._check_z(z)
         ekfd_step(self.x, self.x_pred, self.P, self.nis, self.started, z[:, :2], z[:, 2:],
                   self._tau, self.tau_prev, self.geometry, self.phi, self.gamma, self.Q,
-                  self.W, self.P0, self._work)
+                  self.W, self.P0, self._work, self._steps(dt_s))

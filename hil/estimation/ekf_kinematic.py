@@ -17,6 +17,10 @@ Noise defaults are those of 5.5.3.1: R = diag(1e-12, 1e-12, 0.8, 0.8) (rad^2, ra
 states, added as V_d in eq. 5-106). The thesis tuned them at 6 ms.
 
 All arms of the rig are filtered together: arrays carry a leading arm index.
+
+Samples with their own time: a sample dt after the last is predicted over the n = dt / T
+periods it spans (F(T)^n = F(n T) for this model, Q added once per period as its definition
+is), then updated; a repeated sample (n = 0) changes nothing (docs/estimation.md).
 """
 
 import numpy as np
@@ -24,6 +28,7 @@ from numba import njit
 
 from hil.estimation.accel_model import accel_output, accel_output_jacobian
 from hil.estimation.ekf import covariance_matrix, predict_covariance, update_whitened, whitening
+from hil.maths.filters import gap_steps
 
 N_STATES = 6
 N_OUTPUTS = 4
@@ -107,19 +112,24 @@ def gather_output(q, accel, z):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def ekfk_step(X, XP, P, NIS, started, Qm, Am, G, F, Q, W, P0, work):
-    """One tick for every arm: predict from the last tick (x(n)- = F x(n-1)+), update with
+def ekfk_step(X, XP, P, NIS, started, Qm, Am, G, F, Q, W, P0, work, steps):
+    """One tick for every arm: predict from the last tick (x(n)- = F x(n-1)+; F applied
+    `steps` times, the periods since the last sample), update with
     z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y), then the one-step prediction XP = F x(n)+
-    for the observer's predictor. started[arm] = 0 initialises that arm from z instead."""
+    for the observer's predictor. started[arm] = 0 initialises that arm from z instead;
+    steps = 0 (a repeated sample) changes nothing of a started arm."""
     z = work[3, 4, :N_OUTPUTS]
     for a in range(X.shape[0]):
         x = X[a]
+        if started[a] and steps == 0:
+            continue
         gather_output(Qm[a], Am[a], z)
         if started[a]:
             tmp = work[3, 3]
-            linear_transition(F, x, tmp)
-            x[:] = tmp
-            predict_covariance(P[a], F, Q, work[0])
+            for _ in range(steps):
+                linear_transition(F, x, tmp)
+                x[:] = tmp
+                predict_covariance(P[a], F, Q, work[0])
         else:
             initialise(x, P[a], z, P0)
             started[a] = 1
@@ -198,11 +208,16 @@ class EkfKinematic:
             self.nis[a] = output_update(self.geometry[a], self.x[a], self.P[a], z[a], self.W,
                                         self._work)
 
-    def step(self, z):
-        """The per-tick call: predict from the last tick, update with z, one-step prediction."""
+    def step(self, z, dt_s: float | None = None):
+        """The per-tick call: predict from the last tick (over dt_s, s, the time of z after
+        the last sample; None: one period), update with z, one-step prediction."""
         z = self._check_z(z)
         ekfk_step(self.x, self.x_pred, self.P, self.nis, self.started, z[:, :2], z[:, 2:],
-                  self.geometry, self.F, self.Q, self.W, self.P0, self._work)
+                  self.geometry, self.F, self.Q, self.W, self.P0, self._work,
+                  self._steps(dt_s))
+
+    def _steps(self, dt_s) -> int:
+        return 1 if dt_s is None else gap_steps(float(dt_s), self.period_s)
 
     @property
     def qdd(self) -> np.ndarray:

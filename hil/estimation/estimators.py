@@ -6,7 +6,8 @@ be a view into the loop's shared memory).
 
 Per tick, after reading the measurement and before the controller:
 
-    bank.step(q, accel, tau_applied)   # tau_applied: torque over the period just ended
+    bank.step(q, accel, tau_applied, dt_s)   # tau_applied: torque over the period just
+                                             # ended; dt_s: the sample's own time (s)
     bank.qdd, bank.qdd_pred            # [arm, joint] views: the observer's input and the
                                        # EKF's one-step prediction (5.5.3.4)
 
@@ -32,6 +33,7 @@ from hil.estimation.identification import (
 )
 from hil.estimation.second_difference import SecondDifference, second_difference_step
 from hil.estimation.settings import FEEDS, EstimationSettings
+from hil.maths.filters import gap_steps
 from hil.maths.model import ArmModel
 
 PER_JOINT = ("second_difference.qdd", "accelerometer.qdd", "ekf_k.q", "ekf_k.qd", "ekf_k.qdd",
@@ -99,6 +101,7 @@ def publish(values, sd, acc, kx, kxp, knis, dx, dxp, dnis, feed):
 def state_fields(n):
     """The packed layout for n arms (see bank_step, which reads it in this order)."""
     return (("second_difference", "_q", (n, 2, 2)), ("second_difference", "_count", (1,)),
+            ("second_difference", "_h", (1,)),
             ("second_difference", "coefficients", (5,)),
             ("second_difference", "_filter", (n, 2, 4)), ("second_difference", "qdd", (n, 2)),
             ("accelerometer", "geometry", (n, 5)), ("accelerometer", "base_angle", (n,)),
@@ -117,51 +120,56 @@ def state_fields(n):
 
 
 @njit(cache=True, error_model="numpy")
-def bank_step(buf, off, values, q, accel, tau, T, feed):
-    """The four estimators and publish in one compiled call, state in buf (state_fields)."""
+def bank_step(buf, off, values, q, accel, tau, T, feed, dt):
+    """The four estimators and publish in one compiled call, state in buf (state_fields);
+    dt (s): the time of this sample after the last one (0: a repeated sample)."""
     n = q.shape[0]
     sd_q = field(buf, off[0], (n, 2, 2))
     sd_count = field(buf, off[1], (1,))
-    sd_c = field(buf, off[2], (5,))
-    sd_s = field(buf, off[3], (n, 2, 4))
-    sd_out = field(buf, off[4], (n, 2))
-    ac_g = field(buf, off[5], (n, 5))
-    ac_base = field(buf, off[6], (n,))
-    ac_q = field(buf, off[7], (n, 2))
-    ac_count = field(buf, off[8], (1,))
-    ac_c = field(buf, off[9], (5,))
-    ac_s = field(buf, off[10], (n, 2, 4))
-    ac_raw = field(buf, off[11], (n, 2))
-    ac_out = field(buf, off[12], (n, 2))
-    k_x = field(buf, off[13], (n, 6))
-    k_xp = field(buf, off[14], (n, 6))
-    k_p = field(buf, off[15], (n, 6, 6))
-    k_nis = field(buf, off[16], (n,))
-    k_started = field(buf, off[17], (n,))
-    k_g = field(buf, off[18], (n, 5))
-    k_f = field(buf, off[19], (6, 6))
-    k_q = field(buf, off[20], (6, 6))
-    k_w = field(buf, off[21], (4, 4))
-    k_p0 = field(buf, off[22], (6, 6))
-    k_work = field(buf, off[23], (4, 6, 6))
-    d_x = field(buf, off[24], (n, 6))
-    d_xp = field(buf, off[25], (n, 6))
-    d_p = field(buf, off[26], (n, 6, 6))
-    d_nis = field(buf, off[27], (n,))
-    d_started = field(buf, off[28], (n,))
-    d_taup = field(buf, off[29], (n, 2))
-    d_g = field(buf, off[30], (n, 5))
-    d_phi = field(buf, off[31], (n, 2, 6))
-    d_gam = field(buf, off[32], (3,))
-    d_q = field(buf, off[33], (6, 6))
-    d_w = field(buf, off[34], (4, 4))
-    d_p0 = field(buf, off[35], (6, 6))
-    d_work = field(buf, off[36], (6, 6, 6))
-    second_difference_step(sd_q, sd_count, sd_c, sd_s, q, T, sd_out)
-    accelerometer_step(ac_g, ac_base, ac_q, ac_count, ac_c, ac_s, ac_raw, q, accel, T, ac_out)
-    ekfk_step(k_x, k_xp, k_p, k_nis, k_started, q, accel, k_g, k_f, k_q, k_w, k_p0, k_work)
+    sd_h = field(buf, off[2], (1,))
+    sd_c = field(buf, off[3], (5,))
+    sd_s = field(buf, off[4], (n, 2, 4))
+    sd_out = field(buf, off[5], (n, 2))
+    ac_g = field(buf, off[6], (n, 5))
+    ac_base = field(buf, off[7], (n,))
+    ac_q = field(buf, off[8], (n, 2))
+    ac_count = field(buf, off[9], (1,))
+    ac_c = field(buf, off[10], (5,))
+    ac_s = field(buf, off[11], (n, 2, 4))
+    ac_raw = field(buf, off[12], (n, 2))
+    ac_out = field(buf, off[13], (n, 2))
+    k_x = field(buf, off[14], (n, 6))
+    k_xp = field(buf, off[15], (n, 6))
+    k_p = field(buf, off[16], (n, 6, 6))
+    k_nis = field(buf, off[17], (n,))
+    k_started = field(buf, off[18], (n,))
+    k_g = field(buf, off[19], (n, 5))
+    k_f = field(buf, off[20], (6, 6))
+    k_q = field(buf, off[21], (6, 6))
+    k_w = field(buf, off[22], (4, 4))
+    k_p0 = field(buf, off[23], (6, 6))
+    k_work = field(buf, off[24], (4, 6, 6))
+    d_x = field(buf, off[25], (n, 6))
+    d_xp = field(buf, off[26], (n, 6))
+    d_p = field(buf, off[27], (n, 6, 6))
+    d_nis = field(buf, off[28], (n,))
+    d_started = field(buf, off[29], (n,))
+    d_taup = field(buf, off[30], (n, 2))
+    d_g = field(buf, off[31], (n, 5))
+    d_phi = field(buf, off[32], (n, 2, 6))
+    d_gam = field(buf, off[33], (3,))
+    d_q = field(buf, off[34], (6, 6))
+    d_w = field(buf, off[35], (4, 4))
+    d_p0 = field(buf, off[36], (6, 6))
+    d_work = field(buf, off[37], (6, 6, 6))
+    steps = gap_steps(dt, T)
+    second_difference_step(sd_q, sd_count, sd_c, sd_s, q, T, sd_out, dt, sd_h)
+    accelerometer_step(ac_g, ac_base, ac_q, ac_count, ac_c, ac_s, ac_raw, q, accel, T, ac_out,
+                       dt)
+    ekfk_step(k_x, k_xp, k_p, k_nis, k_started, q, accel, k_g, k_f, k_q, k_w, k_p0, k_work,
+              steps)
     ekfd_step(d_x, d_xp, d_p, d_nis, d_started, q, accel, tau, d_taup, d_g, d_phi, d_gam, d_q,
-              d_w, d_p0, d_work)
+              d_w, d_p0, d_work, steps)
     publish(values, sd_out, ac_out, k_x, k_xp, k_nis, d_x, d_xp, d_nis, feed)
 
 
@@ -289,27 +297,31 @@ class EstimatorBank:
                 (self.ekf_k.x[:, 4:6], self.ekf_k.x_pred[:, 4:6]),
                 (self.ekf_d.x[:, 4:6], self.ekf_d.x_pred[:, 4:6])][feed]
 
-    def step(self, q: np.ndarray, accel: np.ndarray, tau_applied: np.ndarray):
+    def step(self, q: np.ndarray, accel: np.ndarray, tau_applied: np.ndarray,
+             dt_s: float | None = None):
         """One tick: q [arm, joint] rad, accel [arm, (x, y)] m/s^2 (bias-calibrated, sensor
         frame), tau_applied [arm, joint] N m over the period that just ended (float64,
-        C-contiguous; not checked here, the loop passes its own arrays)."""
+        C-contiguous; not checked here, the loop passes its own arrays), dt_s the time of
+        this sample after the last one (s; None: one period; 0: a repeated sample, which
+        changes no estimate)."""
+        dt = self.period_s if dt_s is None else float(dt_s)
         seen_q, seen_accel, seen_tau = self._inputs
         if q is not seen_q or accel is not seen_accel or tau_applied is not seen_tau:
             self._bank_step, self._inputs = self._pin.for_args(
                 (q, accel, tau_applied), self._state, self._offsets, self.values, q, accel,
-                tau_applied, self.period_s, self.feed)
+                tau_applied, self.period_s, self.feed, dt)
         self._bank_step(self._state, self._offsets, self.values, q, accel, tau_applied,
-                        self.period_s, self.feed)
-        if self.identifier is not None:
-            self._identify(q, tau_applied)
+                        self.period_s, self.feed, dt)
+        if self.identifier is not None and (dt > 0.0 or not self._ticks):
+            self._identify(q, tau_applied, dt)
         self._ticks += 1
 
-    def _identify(self, q, tau):
+    def _identify(self, q, tau, dt):
         idn = self.identifier
         if self._ident_source < 2:  # backward-difference velocity for the non-EKF sources
             if self._ticks:
                 np.subtract(q, self._q_last, out=self._qd)
-                self._qd /= self.period_s
+                self._qd /= dt
             self._q_last[:] = q
         idn.samples += identify_step(idn._kind, idn._alg, idn.theta, idn.C, q, self._ident_qd,
                                      self._ident_qdd, tau, idn.r, idn.forgetting,

@@ -3,16 +3,22 @@
     qd(k)  = (q(k) - q(k-1)) / T                       (backward difference)
     qdd(k) = (q(k) - 2 q(k-1) + q(k-2)) / T^2          (second difference)
 
+over each sample's own time: with h1, h2 the times of samples k and k-1 after the ones
+before them (`Measurement.sample_dt_s`), qd(k) = (q(k) - q(k-1)) / h1 and qdd(k) =
+2 ((q(k) - q(k-1)) / h1 - (q(k-1) - q(k-2)) / h2) / (h1 + h2), the formulas above when
+h1 = h2 = T; a repeated sample (dt 0) holds both (docs/estimation.md).
+
 optionally through a second-order Butterworth (3.4.3): the second difference of 1e-5 rad
 resolver counts at 1 ms is noisy by about 10 rad/s^2 per count. For motion under a torque
 held over each period the second difference is the mean acceleration of the last two
 periods, so its `lag` for the observer is 1.5 ticks (hil.control.observer).
 
 The estimate stage of the loop: an estimator is any object with
-`update(q, accel, tau_applied) -> None` (resolver angles [arm, joint] rad, accelerometer
-readings [arm, (x, y)] m/s^2, the torque applied over the period that just ended [arm, joint]
-N m) that fills `qd` and `qdd` ([arm, joint] arrays) and has a `lag` in ticks (how many ticks
-older than this tick's commanded acceleration its `qdd` is, for the observer);
+`update(q, accel, tau_applied, dt_s=None) -> None` (resolver angles [arm, joint] rad,
+accelerometer readings [arm, (x, y)] m/s^2, the torque applied over the period that just ended
+[arm, joint] N m, the sample's time after the last one, s: None for one period) that fills
+`qd` and `qdd` ([arm, joint] arrays) and has a `lag` in ticks (how many ticks older than this
+tick's commanded acceleration its `qdd` is, for the observer);
 `ACCELERATION_SOURCES` maps setup names to factories `(period_s, filter_hz, settings, models,
 radius, base_angle)`.
 
@@ -30,22 +36,33 @@ from numba import njit
 
 from drivers.compiled import Pinned
 from hil.control.packed import field, pack, starts
-from hil.maths.filters import biquad_step, butterworth2
+from hil.maths.filters import biquad_gap, butterworth2, gap_steps
+from hil.maths.velocity import second_difference_rate
 
 # The second difference's arrays, one buffer (hil.control.packed: one argument, not five).
 SD_FIELDS = (("q1", (2, 2)), ("q2", (2, 2)), ("filt_state", (4, 4)), ("qd", (2, 2)),
-             ("qdd", (2, 2)))
-_SD_Q1, _SD_Q2, _SD_FILT, _SD_QD, _SD_QDD = starts(SD_FIELDS)
+             ("qdd", (2, 2)), ("h2", (1,)))
+_SD_Q1, _SD_Q2, _SD_FILT, _SD_QD, _SD_QDD, _SD_H2 = starts(SD_FIELDS)
 
 
 @njit(cache=True, error_model="numpy")
-def second_difference_kernel(q, state, n_seen, period, filt):
+def second_difference_kernel(q, state, n_seen, period, filt, dt):
     """qd, qdd from q and the two previous samples q1, q2 (the fields of `state`, SD_FIELDS,
-    updated in place); until there are three samples the missing ones are taken equal to
-    the first (zero rates)."""
+    updated in place), q sampled dt (s) after q1; until there are three samples the missing
+    ones are taken equal to the first (zero rates). A repeated sample (dt <= 0) changes
+    nothing; across a gap the filter steps once per period it spans (hil.maths.filters)."""
     q1, q2 = field(state, _SD_Q1, (2, 2)), field(state, _SD_Q2, (2, 2))
     filt_state = field(state, _SD_FILT, (4, 4))
     qd, qdd = field(state, _SD_QD, (2, 2)), field(state, _SD_QDD, (2, 2))
+    h2 = field(state, _SD_H2, (1,))
+    if n_seen == 0:
+        dt = period
+        h2[0] = period
+    elif dt <= 0.0:
+        return
+    elif n_seen == 1:
+        h2[0] = dt
+    steps = gap_steps(dt, period)
     for a in range(2):
         for j in range(2):
             if n_seen == 0:
@@ -53,13 +70,14 @@ def second_difference_kernel(q, state, n_seen, period, filt):
                 q2[a, j] = q[a, j]
             elif n_seen == 1:
                 q2[a, j] = q1[a, j]
-            qd[a, j] = (q[a, j] - q1[a, j]) / period
-            raw = (q[a, j] - 2.0 * q1[a, j] + q2[a, j]) / (period * period)
+            qd[a, j] = (q[a, j] - q1[a, j]) / dt
+            raw = second_difference_rate(q[a, j], q1[a, j], q2[a, j], dt, h2[0])
             if filt.shape[0]:
-                raw = biquad_step(filt, filt_state[2 * a + j], raw)
+                raw = biquad_gap(filt, filt_state[2 * a + j], raw, steps)
             qdd[a, j] = raw
             q2[a, j] = q1[a, j]
             q1[a, j] = q[a, j]
+    h2[0] = dt
 
 
 class SecondDifferenceSource:
@@ -85,13 +103,16 @@ class SecondDifferenceSource:
         self._q = None
         self._kernel = second_difference_kernel
 
-    def update(self, q, accel=None, tau_applied=None):
-        """Feed the measured angles of this tick (rad); the other readings are not used."""
+    def update(self, q, accel=None, tau_applied=None, dt_s=None):
+        """Feed the measured angles of this tick (rad), sampled dt_s (s; None: one period)
+        after the last ones; the other readings are not used."""
+        dt = self.period_s if dt_s is None else float(dt_s)
         if q is not self._q:
             self._kernel, (self._q,) = self._pin.for_args((q,), q, self._state, 0,
-                                                          self.period_s, self.filt)
-        self._kernel(q, self._state, self._seen, self.period_s, self.filt)
-        self._seen = min(self._seen + 1, 2)
+                                                          self.period_s, self.filt, dt)
+        self._kernel(q, self._state, self._seen, self.period_s, self.filt, dt)
+        if self._seen == 0 or dt > 0.0:
+            self._seen = min(self._seen + 1, 2)
 
 
 def second_difference(period_s, filter_hz=None, settings=None, models=None, radius=None,
@@ -116,10 +137,10 @@ class BankSource:
         self._vel = SecondDifferenceSource(period_s)
         self.qd = self._vel.qd
 
-    def update(self, q, accel, tau_applied):
+    def update(self, q, accel, tau_applied, dt_s=None):
         """One tick of every estimator (units as in the module docstring)."""
-        self._vel.update(q)
-        self.bank.step(q, accel, tau_applied)
+        self._vel.update(q, dt_s=dt_s)
+        self.bank.step(q, accel, tau_applied, dt_s)
 
 
 def _bank(feed, prediction=False):

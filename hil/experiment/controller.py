@@ -3,9 +3,11 @@
 `SetupController.step(tick, m)` is read -> estimate -> control -> safety (the loop writes):
 
 * estimate: joint velocity and acceleration from the setup's `[acceleration]` source
-  (`hil.estimation.sources.ACCELERATION_SOURCES`; any object with `update(q, accel, tau_applied)`,
-  `qd`, `qdd`, `lag`; tau_applied is the torque this controller returned last tick, zero
-  after a restart); the estimator bank's sources also publish every estimate (`est.*`);
+  (`hil.estimation.sources.ACCELERATION_SOURCES`; any object with
+  `update(q, accel, tau_applied, dt_s)`, `qd`, `qdd`, `lag`; tau_applied is the torque this
+  controller returned last tick, zero after a restart; dt_s the measurement's
+  `sample_dt_s`, the sample's own time); the estimator bank's sources also publish every
+  estimate (`est.*`);
 * control: the phase (`hil.experiment.dual_arm.PhaseSchedule`: by duration or on reaching
   the targets),
   its targets, the virtual forces (`hil.experiment.dual_arm.virtual_forces`: the inter-arm impedance
@@ -213,8 +215,9 @@ class ControlStack:
             if self.observer is not None:
                 self.observer.comp = self.comp
 
-    def update(self, q, qd, qdd, phase: int, x_d) -> np.ndarray:
-        """Torques (N m) for measured q, the estimator's qd/qdd and this tick's targets."""
+    def update(self, q, qd, qdd, phase: int, x_d, dt_s: float | None = None) -> np.ndarray:
+        """Torques (N m) for measured q, the estimator's qd/qdd and this tick's targets; dt_s:
+        the time of q's sample after the last one (s; None: one period)."""
         if self.virtual or self.kind == "pd":
             end_effector_state(self.kin, q, qd, self.x, self.xd)
         if self.virtual:
@@ -232,7 +235,7 @@ class ControlStack:
         obs = self.observer
         if obs is not None:
             obs.gain = self.gain[0]
-            self.tau += obs.update(q, qdd, ctrl.qdd_c)
+            self.tau += obs.update(q, qdd, ctrl.qdd_c, dt_s)
             np.copyto(self.delta, obs.delta_used)
         return self.tau
 
@@ -456,13 +459,14 @@ class SetupController(LoopController):
         k = self._k
         q = m.q
         est = self.est
-        est.update(q, m.accel, self._tau_last)
+        dt = getattr(m, "sample_dt_s", None)
+        est.update(q, m.accel, self._tau_last, dt)
         ph = self.schedule.step(k, self.stack.x)  # x of the last tick (reached phases)
         x_d = self.x_d
         np.copyto(x_d, self._target_rows[ph])
         if self.q_d is not None:
             np.copyto(self.q_d, self.stack.q_target_rows[ph])
-        tau = self.stack.update(q, est.qd, est.qdd, ph, x_d)
+        tau = self.stack.update(q, est.qd, est.qdd, ph, x_d, dt)
         safety = self.safety
         fault = safety.check(k * self.period_s, m, est.qd, self.stack.x, tau)
         np.copyto(self.qd, est.qd)

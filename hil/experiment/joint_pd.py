@@ -68,7 +68,7 @@ class PoseHold(PoseHolder):
             s = min(1.0, (tick - self._k0 + 1) / self._n)
             np.multiply(self._dq, 0.5 - 0.5 * math.cos(math.pi * s), out=self.target)
             self.target += self._q0
-        qd = self._vel.update(m.q)
+        qd = self._vel.update(m.q, getattr(m, "sample_dt_s", None))
         return pd_torque_into(self.k, self.b, m.q, qd, self.target, self.tau,
                               self._scratch), Status.OK
 
@@ -143,7 +143,7 @@ class JointPdController(LoopController):
     def step(self, tick: int, m):
         if tick == 0 and self._target0 is None:
             self.q_d[...] = m.q
-        qd = self._vel.update(m.q)
+        qd = self._vel.update(m.q, getattr(m, "sample_dt_s", None))
         np.copyto(self.qd, qd)
         if self.q_true is not None:
             self.truth(self.q_true)

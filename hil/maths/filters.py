@@ -10,6 +10,11 @@ with the cut-off pre-warped (so the gain at f_c is exactly 1/sqrt 2). With k = t
 
 This reproduces Table 3-2 (T = 1 ms) and Table 5-2 (T = 6 ms: the table's "167 Hz" is
 1/6 ms = 166.67 Hz, and only the period reproduces its digits) to their printed precision.
+
+Across a gap in the samples (a stall: docs/estimation.md, "Samples with their own time") a
+filter with these fixed coefficients steps once per nominal period the gap spans
+(`gap_steps`), its input taken on the straight line from its last input to the new one
+(`biquad_gap`); a repeated sample (dt 0) steps nothing and the output holds.
 """
 
 import math
@@ -45,6 +50,39 @@ def biquad_step(coef, state, x):
     state[S_Y2] = state[S_Y1]
     state[S_Y1] = y
     return y
+
+
+# Steps of the nominal period a fixed-coefficient recursion makes across one gap at most
+# (CHOSEN: the 20 Hz filters of 3.4.3 have forgotten their state after a few tens of
+# periods at 1 ms, and a gap this long faults the stale or deadline checks first).
+MAX_GAP_STEPS = 128
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def gap_steps(dt, period):
+    """Nominal periods (s) a sample's time dt (s) spans for a recursion discretised at
+    `period`: 0 for a repeated sample (dt <= 0), else the nearest whole number, at least 1
+    and at most MAX_GAP_STEPS."""
+    if dt <= 0.0:
+        return 0
+    if dt == period:
+        return 1
+    n = int(round(dt / period))
+    return min(max(n, 1), MAX_GAP_STEPS)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def biquad_gap(coef, state, x, n):
+    """n periods of eq. 3-3 ending with input x, the inputs in between on the line from the
+    last input to x; n = 1 is biquad_step, n = 0 returns the held output."""
+    if n == 1:
+        return biquad_step(coef, state, x)
+    if n == 0:
+        return state[S_Y1]
+    x0 = state[S_X1]
+    for i in range(1, n):
+        biquad_step(coef, state, x0 + (x - x0) * (i / n))
+    return biquad_step(coef, state, x)
 
 
 @njit(cache=True, error_model="numpy")
