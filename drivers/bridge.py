@@ -20,7 +20,10 @@ themselves take that long; with one, a VM stall of a few tens of ms is not a dea
 
 The bridge latches its registers on its own clock and answers a frame at once, so a sample's
 time is that of the host frame it answers: `sample_time` (monotonic s) is the send time of
-the frame the newest answer acks, which the late-taken answer keeps too. Answers skipped as
+the frame the newest answer acks, which the late-taken answer keeps too. An answer taken
+more than a period and the budget after its frame went out may have been latched anywhere
+in between (this host or the board stalled, or both, as a VM stall does), and its
+`sample_time` is NaN: not known. Answers skipped as
 late are not lost: after a stall of the bridge it answers every frame it missed at once,
 and only the gaps in its sequence that no answer filled count as lost.
 """
@@ -196,7 +199,9 @@ class BridgeBoard(BoardTransport):
         self.missed_in_row = 0
         self._answered = True
         self.rx_time = time.monotonic()
-        self.sample_time = self._sent_time
+        span = self.rx_time - self._sent_time
+        self.sample_time = (self._sent_time if self.period_s is None
+                            or span <= self.period_s + self.reply_budget_s else math.nan)
         late = self.stats["late"]
         if self.last is not None:
             gap = (up.seq - self.last.seq - 1) & 0xFFFF

@@ -29,6 +29,7 @@ class Measurement:
     # The time of this sample after the one before it (s): a whole number of control periods
     # (the periods between the frames the two samples answer; exactly one period per
     # exchange in lockstep); 0.0 when the frame is the previous one again (no new sample);
+    # NaN when the time of this sample or of the one before is not known (docs/estimation.md);
     # None when the rig does not say (one nominal period).
     sample_dt_s: float | None = None
 

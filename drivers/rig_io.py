@@ -6,6 +6,7 @@ through a board counter; a joint on a CiA-402 drive (`drive = "cia402"` in the r
 description) takes its torque and gives its angle through its PDOs on CAN.
 """
 
+import math
 import time
 from typing import TYPE_CHECKING
 
@@ -297,13 +298,16 @@ class RigIO(RigInterface):
     def _sample_dt(self) -> float | None:
         """The time of a new frame's sample after the last one's (s): the whole number of
         board periods (at least one) nearest the time between the frames they answer; one
-        period when the board does not time its frames; None without a period."""
+        period when the board does not time its frames; NaN when the board does not know
+        either sample's time; None without a period."""
         period = self._period
         if period is None:
             return None
         t, last = getattr(self.board, "sample_time", None), self._sample_time
         if t is None or last is None:
             return period
+        if math.isnan(t) or math.isnan(last):
+            return math.nan
         return period * max(1, round((t - last) / period))
 
     def _convert(self):

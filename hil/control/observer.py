@@ -26,10 +26,11 @@ motion is the mean acceleration of the last two periods, so it is paired with
 (a(k-1) + a(k-2)) / 2 (lag = 1.5); an estimate of the last period alone uses a(k-1)
 (lag = 1). The thesis pairs tau(t-1) with qdd(t-1); the half tick matters little at 1 ms.
 
-Samples with their own time: on a repeated sample (dt 0) the estimate holds and so does the
-observer (d, the filter, the predictor's history; its torque is the held signal's); a
-sample n periods after the last steps the filter and the predictor's history over the n
-periods, their input on the line from the last one (hil.maths.filters.biquad_gap,
+Samples with their own time: on a repeated sample (dt 0), or one whose time is not known
+(dt NaN), the estimate holds and so does the observer (d, the filter, the predictor's
+history; its torque is the held signal's); a sample n periods after the last steps the
+filter and the predictor's history over the n periods, their input on the line from the
+last one (hil.maths.filters.biquad_gap,
 hil.control.predictor.push_history_gap; docs/estimation.md). The lagged commands advance
 every tick either way: each is what the arm was driven with over its period.
 """
@@ -65,13 +66,14 @@ def observer_kernel(coef, comp, q, qdd_meas, qdd_c, weights, gain, filt, filt_st
     coef 2xN, comp (3,), q, qdd_meas, qdd_c 2x2; weights (w1, w2) of a(k-1), a(k-2); gain g;
     filt (b1, b2, b3, a2, a3) or an empty array for no filter, filt_state 4x4; predict
     (bool), hist 4 x HISTORY; a_prev 2x2x2 (a(k-1), a(k-2)); steps: periods since the last
-    sample (0: a repeated one, the signal held). Outputs: d (raw), delta (filtered),
-    delta_used (g times the filtered or predicted value), rad/s^2, tau_obs N m.
+    sample (0: a repeated one, -1: one whose time is not known; the signal held). Outputs:
+    d (raw), delta (filtered), delta_used (g times the filtered or predicted value),
+    rad/s^2, tau_obs N m.
     """
     inertia_on = comp[COMP_INERTIA] != 0.0
     for a in range(2):
         for j in range(2):
-            if steps == 0:
+            if steps <= 0:
                 continue
             i = 2 * a + j
             d[a, j] = weights[0] * a_prev[0, a, j] + weights[1] * a_prev[1, a, j] \

@@ -63,7 +63,7 @@ def push_history(h, y):
 @njit(cache=True, error_model="numpy", inline="always")
 def push_history_gap(h, y, n):
     """y comes n periods after h[0]: push the samples of those periods on the line from h[0]
-    to y (y last); n = 1 is push_history, n = 0 pushes nothing."""
+    to y (y last); n = 1 is push_history, n <= 0 pushes nothing."""
     if n == 1:
         push_history(h, y)
         return

@@ -27,9 +27,13 @@ def accelerometer_step(G, base_angle, Qprev, count, C, S, raw, q, accel, T, out,
     """One tick for every arm: G [arm] geometry rows (l1, r_x, r_y, b_x, b_y); Qprev [arm,
     joint] the last angles; raw [arm, joint] the last unfiltered estimate (held at the
     singularity); q [arm, joint] rad, sampled dt (s) after Qprev; accel [arm, (x, y)] m/s^2;
-    out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing."""
+    out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing; one whose time is
+    not known (dt NaN) only becomes Qprev."""
     if count[0] == 0:
         dt = T
+    elif dt != dt:  # its time not known: the estimate holds, the next qd is from here
+        Qprev[:, :] = q
+        return
     elif dt <= 0.0:
         return
     steps = gap_steps(dt, T)

@@ -183,11 +183,16 @@ def ekfd_step(X, XP, P, NIS, started, Qm, Am, TAU, TAUP, G, PHI, gam, Q, W, P0, 
     the torque rate in the first, TAU held in the others, as the drives hold it), update
     with z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y), then the one-step prediction XP with
     TAU held (torque rate zero) for the observer's predictor. steps = 0 (a repeated sample)
-    changes nothing of a started arm."""
+    changes nothing of a started arm, steps < 0 (a sample whose time is not known) only
+    moves its angle states to the resolvers'."""
     z = work[3, 4, :4]
     for a in range(X.shape[0]):
         x = X[a]
-        if started[a] and steps == 0:
+        if started[a] and steps <= 0:
+            if steps < 0:
+                x[0] = Qm[a, 0]
+                x[1] = Qm[a, 1]
+                dynamic_transition(PHI[a], gam, x, TAU[a, 0], TAU[a, 1], 0.0, 0.0, XP[a])
             continue
         gather_output(Qm[a], Am[a], z)
         if started[a]:

@@ -20,7 +20,8 @@ All arms of the rig are filtered together: arrays carry a leading arm index.
 
 Samples with their own time: a sample dt after the last is predicted over the n = dt / T
 periods it spans (F(T)^n = F(n T) for this model, Q added once per period as its definition
-is), then updated; a repeated sample (n = 0) changes nothing (docs/estimation.md).
+is), then updated; a repeated sample (n = 0) changes nothing, one whose time is not known
+only moves the angle states to it (docs/estimation.md).
 """
 
 import numpy as np
@@ -117,11 +118,16 @@ def ekfk_step(X, XP, P, NIS, started, Qm, Am, G, F, Q, W, P0, work, steps):
     `steps` times, the periods since the last sample), update with
     z = (Qm[arm], Am[arm]) = (q1, q2, a_x, a_y), then the one-step prediction XP = F x(n)+
     for the observer's predictor. started[arm] = 0 initialises that arm from z instead;
-    steps = 0 (a repeated sample) changes nothing of a started arm."""
+    steps = 0 (a repeated sample) changes nothing of a started arm, steps < 0 (a sample
+    whose time is not known) only moves its angle states to the resolvers'."""
     z = work[3, 4, :N_OUTPUTS]
     for a in range(X.shape[0]):
         x = X[a]
-        if started[a] and steps == 0:
+        if started[a] and steps <= 0:
+            if steps < 0:
+                x[0] = Qm[a, 0]
+                x[1] = Qm[a, 1]
+                linear_transition(F, x, XP[a])
             continue
         gather_output(Qm[a], Am[a], z)
         if started[a]:

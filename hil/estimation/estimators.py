@@ -303,7 +303,8 @@ class EstimatorBank:
         frame), tau_applied [arm, joint] N m over the period that just ended (float64,
         C-contiguous; not checked here, the loop passes its own arrays), dt_s the time of
         this sample after the last one (s; None: one period; 0: a repeated sample, which
-        changes no estimate)."""
+        changes no estimate; NaN: not known, the estimates hold and the differences start
+        again from it)."""
         dt = self.period_s if dt_s is None else float(dt_s)
         seen_q, seen_accel, seen_tau = self._inputs
         if q is not seen_q or accel is not seen_accel or tau_applied is not seen_tau:
@@ -312,8 +313,11 @@ class EstimatorBank:
                 tau_applied, self.period_s, self.feed, dt)
         self._bank_step(self._state, self._offsets, self.values, q, accel, tau_applied,
                         self.period_s, self.feed, dt)
-        if self.identifier is not None and (dt > 0.0 or not self._ticks):
-            self._identify(q, tau_applied, dt)
+        if self.identifier is not None:
+            if dt > 0.0 or not self._ticks:
+                self._identify(q, tau_applied, dt)
+            elif dt != dt:  # its time not known: the next velocity is taken from it
+                self._q_last[:] = q
         self._ticks += 1
 
     def _identify(self, q, tau, dt):

@@ -25,9 +25,16 @@ def second_difference_step(Q, count, C, S, q, T, out, dt, h):
     """One tick for every arm and joint: Q [arm, joint, 2] holds q(n-1), q(n-2); count: ticks
     seen (capped at 2); C (5) the filter coefficients; S [arm, joint, 4] the filter states;
     q [arm, joint] rad, sampled dt (s) after q(n-1); h (1,): the time of q(n-1) after
-    q(n-2) (s); out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing."""
+    q(n-2) (s); out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing; one
+    whose time is not known (dt NaN) moves q(n-1), q(n-2) by its offset."""
     if count[0] == 0:
         dt = T
+    elif dt != dt:  # its time not known: the rate holds, the samples move to it
+        for a in range(q.shape[0]):
+            for j in range(q.shape[1]):
+                Q[a, j, 1] += q[a, j] - Q[a, j, 0]
+                Q[a, j, 0] = q[a, j]
+        return
     elif dt <= 0.0:
         return
     steps = gap_steps(dt, T)

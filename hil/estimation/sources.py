@@ -6,7 +6,8 @@
 over each sample's own time: with h1, h2 the times of samples k and k-1 after the ones
 before them (`Measurement.sample_dt_s`), qd(k) = (q(k) - q(k-1)) / h1 and qdd(k) =
 2 ((q(k) - q(k-1)) / h1 - (q(k-1) - q(k-2)) / h2) / (h1 + h2), the formulas above when
-h1 = h2 = T; a repeated sample (dt 0) holds both (docs/estimation.md).
+h1 = h2 = T; a repeated sample (dt 0) holds both, and so does a sample whose time is not
+known (dt NaN), from which the next differences are taken (docs/estimation.md).
 
 optionally through a second-order Butterworth (3.4.3): the second difference of 1e-5 rad
 resolver counts at 1 ms is noisy by about 10 rad/s^2 per count. For motion under a torque
@@ -50,7 +51,9 @@ def second_difference_kernel(q, state, n_seen, period, filt, dt):
     """qd, qdd from q and the two previous samples q1, q2 (the fields of `state`, SD_FIELDS,
     updated in place), q sampled dt (s) after q1; until there are three samples the missing
     ones are taken equal to the first (zero rates). A repeated sample (dt <= 0) changes
-    nothing; across a gap the filter steps once per period it spans (hil.maths.filters)."""
+    nothing; one whose time is not known (dt NaN) moves the previous samples by its offset
+    (the rates hold); across a gap the filter steps once per period it spans
+    (hil.maths.filters)."""
     q1, q2 = field(state, _SD_Q1, (2, 2)), field(state, _SD_Q2, (2, 2))
     filt_state = field(state, _SD_FILT, (4, 4))
     qd, qdd = field(state, _SD_QD, (2, 2)), field(state, _SD_QDD, (2, 2))
@@ -58,6 +61,12 @@ def second_difference_kernel(q, state, n_seen, period, filt, dt):
     if n_seen == 0:
         dt = period
         h2[0] = period
+    elif dt != dt:  # its time not known: the rates hold, the samples move to it
+        for a in range(2):
+            for j in range(2):
+                q2[a, j] += q[a, j] - q1[a, j]
+                q1[a, j] = q[a, j]
+        return
     elif dt <= 0.0:
         return
     elif n_seen == 1:

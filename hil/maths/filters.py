@@ -14,7 +14,8 @@ This reproduces Table 3-2 (T = 1 ms) and Table 5-2 (T = 6 ms: the table's "167 H
 Across a gap in the samples (a stall: docs/estimation.md, "Samples with their own time") a
 filter with these fixed coefficients steps once per nominal period the gap spans
 (`gap_steps`), its input taken on the straight line from its last input to the new one
-(`biquad_gap`); a repeated sample (dt 0) steps nothing and the output holds.
+(`biquad_gap`); a repeated sample (dt 0), or one whose time is not known (dt NaN), steps
+nothing and the output holds.
 """
 
 import math
@@ -60,9 +61,12 @@ MAX_GAP_STEPS = 128
 
 @njit(cache=True, error_model="numpy", inline="always")
 def gap_steps(dt, period):
-    """Nominal periods (s) a sample's time dt (s) spans for a recursion discretised at
-    `period`: 0 for a repeated sample (dt <= 0), else the nearest whole number, at least 1
-    and at most MAX_GAP_STEPS."""
+    """How many nominal periods (`period`, s) a sample's time dt (s) spans for a recursion
+    discretised at that period: 0 for a repeated sample (dt <= 0), -1 for a sample whose
+    time is not known (dt NaN: the rates hold, the positions start again from it), else the
+    nearest whole number, at least 1 and at most MAX_GAP_STEPS."""
+    if dt != dt:
+        return -1
     if dt <= 0.0:
         return 0
     if dt == period:
@@ -74,10 +78,10 @@ def gap_steps(dt, period):
 @njit(cache=True, error_model="numpy", inline="always")
 def biquad_gap(coef, state, x, n):
     """n periods of eq. 3-3 ending with input x, the inputs in between on the line from the
-    last input to x; n = 1 is biquad_step, n = 0 returns the held output."""
+    last input to x; n = 1 is biquad_step, n <= 0 returns the held output."""
     if n == 1:
         return biquad_step(coef, state, x)
-    if n == 0:
+    if n <= 0:
         return state[S_Y1]
     x0 = state[S_X1]
     for i in range(1, n):

@@ -19,7 +19,8 @@ def second_difference_rate(q, q1, q2, h1, h2):
 class BackwardDifference:
     """qd(k) = (q(k) - q(k-1)) / dt(k), element-wise, dt(k) the time of sample k after
     sample k-1 (s; the period T when not given); zero on the first sample; held on a
-    repeated sample (dt = 0: no new information)."""
+    repeated sample (dt = 0: no new information) and on one whose time is not known (dt
+    NaN), from which the next difference is taken."""
 
     def __init__(self, period_s: float, shape=(2, 2)):
         if period_s <= 0:
@@ -34,6 +35,9 @@ class BackwardDifference:
         if self._last is None:
             self._last = np.array(q, dtype=np.float64)
             dt = self.period_s
+        elif dt != dt:
+            self._last[...] = q
+            return self.qd
         elif dt <= 0.0:
             return self.qd
         np.subtract(q, self._last, out=self.qd)
