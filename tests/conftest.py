@@ -18,6 +18,7 @@ TIERS = {
     "test_drivers.py": "unit",
     "test_ekf.py": "unit",
     "test_filters.py": "unit",
+    "test_stalls.py": "unit",
     "test_identification.py": "unit",
     "test_impedance.py": "unit",
     "test_kinematics.py": "unit",
