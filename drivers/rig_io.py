@@ -280,15 +280,19 @@ class RigIO(RigInterface):
 
     def _receive(self, frame: BoardFrame):
         m = self.measurement
-        late, self._late = self._late, self.board.late_answers
+        late = self.board.late_answers
         if self._seq is None:
             m.sample_dt_s = self._period
+            self._late = late
         else:  # kept as a number: the transport may reuse the frame
             gap = (frame.seq - self._seq) % 65536
-            # answers the board skipped as late filled part of the gap: not lost
-            m.lost_frames += max(0, gap - 1 - (self._late - late))
-            if gap and self._timed:
-                m.frame_age_s = 0.0
+            if gap:
+                # answers the board skipped as late filled part of the gap: not lost (those
+                # skipped while the frame was repeated count here too)
+                m.lost_frames += max(0, gap - 1 - (late - self._late))
+                self._late = late
+                if self._timed:
+                    m.frame_age_s = 0.0
             m.sample_dt_s = self._sample_dt() if gap else 0.0
         self._sample_time = getattr(self.board, "sample_time", None)
         self.frame = frame
