@@ -22,10 +22,10 @@ The bridge latches its registers on its own clock and answers a frame at once, s
 time is that of the host frame it answers: `sample_time` (monotonic s) is the send time of
 the frame the newest answer acks, which the late-taken answer keeps too. An answer taken
 more than a period and the budget after its frame went out may have been latched anywhere
-in between (this host or the board stalled, or both, as a VM stall does), and its
-`sample_time` is NaN: not known. Answers skipped as
-late are not lost: after a stall of the bridge it answers every frame it missed at once,
-and only the gaps in its sequence that no answer filled count as lost.
+in between (this host or the board stalled, or both, as a VM stall does): its
+`sample_time` is NaN, not known. Answers skipped as late are not lost: after a stall of the
+bridge it answers every frame it missed at once, and only the gaps in its sequence that no
+answer filled count as lost.
 """
 
 import binascii
@@ -129,7 +129,8 @@ class BridgeBoard(BoardTransport):
         self.rx_time: float | None = None  # monotonic time the newest answer was taken
         self._sent_time = 0.0  # monotonic time the last frame was sent
         # monotonic send time of the frame the newest answer taken acks: when its sample was
-        # latched, to within the board's period and the line's latency (module docstring)
+        # latched, to within the board's period and the line's latency; NaN when the answer
+        # came too late to tell (module docstring)
         self.sample_time: float | None = None
         self._late_at_take = 0  # stats["late"] when the last answer was taken
         self.missed_in_row = 0
