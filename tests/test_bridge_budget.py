@@ -169,7 +169,8 @@ def test_an_answer_later_than_the_budget_is_taken_at_the_next_read():
             assert io.frame.counters[0] == 4 and m.seq == 4
             assert m.stale_frames == 1 and m.frame_age_s == 0.0
             assert board.stats["late"] == 1  # the answer to frame 3, skipped
-            assert m.lost_frames == 1  # the bridge's frame 3 never used
+            # the bridge's frame 3 came and was skipped as late: never used, yet not lost
+            assert m.lost_frames == 0
             assert board.stats["missed"] == 2 and board.stats["late_taken"] == 1
             assert board.stats["sent"] == board.stats["received"] == 4
         finally:
