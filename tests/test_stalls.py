@@ -214,3 +214,29 @@ def test_lockstep_measurements_are_exactly_one_period_apart():
         for _ in range(5):
             m = io.write(np.zeros((2, 2)))
             assert m.sample_dt_s == T
+
+
+def test_after_samples_of_unknown_time_the_second_differences_hold_then_go_on():
+    """Constant acceleration; two samples of unknown time (as RigIO gives after an answer it
+    cannot place) in the middle of a gap: every estimate stays the acceleration."""
+    accel = np.array([[2.0, -3.0], [1.5, 0.5]])
+
+    def angle(k):
+        t = k * T
+        return 0.3 * t + 0.5 * accel * t * t
+
+    rec_bank = EstimatorBank(T)
+    source = SecondDifferenceSource(T)
+    ticks = list(range(300)) + [310, 311] + list(range(312, 330))
+    for i, k in enumerate(ticks):
+        dt = math.nan if k in (310, 311) else T if i == 0 else (k - ticks[i - 1]) * T
+        q = np.ascontiguousarray(angle(k))
+        source.update(q, dt_s=dt)
+        rec_bank.step(q, np.zeros((2, 2)), np.zeros((2, 2)), dt)
+        if i >= 2:
+            np.testing.assert_allclose(source.qdd, accel, rtol=1e-6)
+            chord = (angle(k) - angle(ticks[i - 1])) / T
+            if k not in (310, 311):
+                np.testing.assert_allclose(source.qd, chord, rtol=1e-9)
+        if i >= 250:  # the bank's second difference is filtered: settled on its start-up
+            np.testing.assert_allclose(rec_bank.second_difference.qdd, accel, rtol=1e-3)

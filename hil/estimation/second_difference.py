@@ -25,15 +25,16 @@ def second_difference_step(Q, count, C, S, q, T, out, dt, h):
     """One tick for every arm and joint: Q [arm, joint, 2] holds q(n-1), q(n-2); count: ticks
     seen (capped at 2); C (5) the filter coefficients; S [arm, joint, 4] the filter states;
     q [arm, joint] rad, sampled dt (s) after q(n-1); h (1,): the time of q(n-1) after
-    q(n-2) (s); out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing; one
-    whose time is not known (dt NaN) moves q(n-1), q(n-2) by its offset."""
+    q(n-2) (s); out [arm, joint] rad/s^2. A repeated sample (dt <= 0) changes nothing; after
+    one whose time is not known (dt NaN: h becomes NaN) the estimate holds until both
+    spacings are known again."""
     if count[0] == 0:
         dt = T
-    elif dt != dt:  # its time not known: the rate holds, the samples move to it
+    elif dt != dt:  # its time not known: the rate holds until the spacings are known again
         for a in range(q.shape[0]):
             for j in range(q.shape[1]):
-                Q[a, j, 1] += q[a, j] - Q[a, j, 0]
                 Q[a, j, 0] = q[a, j]
+        h[0] = dt
         return
     elif dt <= 0.0:
         return
@@ -51,7 +52,8 @@ def second_difference_step(Q, count, C, S, q, T, out, dt, h):
                 Q[a, j, 0] = q[a, j]
             Q[a, j, 1] = Q[a, j, 0]
             Q[a, j, 0] = q[a, j]
-            out[a, j] = biquad_gap(C, S[a, j], raw, steps)
+            if raw == raw:  # NaN after a sample of unknown time: the estimate holds
+                out[a, j] = biquad_gap(C, S[a, j], raw, steps)
     h[0] = dt
     if count[0] < 2:
         count[0] += 1

@@ -51,9 +51,9 @@ def second_difference_kernel(q, state, n_seen, period, filt, dt):
     """qd, qdd from q and the two previous samples q1, q2 (the fields of `state`, SD_FIELDS,
     updated in place), q sampled dt (s) after q1; until there are three samples the missing
     ones are taken equal to the first (zero rates). A repeated sample (dt <= 0) changes
-    nothing; one whose time is not known (dt NaN) moves the previous samples by its offset
-    (the rates hold); across a gap the filter steps once per period it spans
-    (hil.maths.filters)."""
+    nothing; after one whose time is not known (dt NaN) the rates hold until the samples
+    around them have known spacings again; across a gap the filter steps once per period it
+    spans (hil.maths.filters)."""
     q1, q2 = field(state, _SD_Q1, (2, 2)), field(state, _SD_Q2, (2, 2))
     filt_state = field(state, _SD_FILT, (4, 4))
     qd, qdd = field(state, _SD_QD, (2, 2)), field(state, _SD_QDD, (2, 2))
@@ -61,11 +61,11 @@ def second_difference_kernel(q, state, n_seen, period, filt, dt):
     if n_seen == 0:
         dt = period
         h2[0] = period
-    elif dt != dt:  # its time not known: the rates hold, the samples move to it
+    elif dt != dt:  # its time not known: the rates hold, the next qd is taken from it
         for a in range(2):
             for j in range(2):
-                q2[a, j] += q[a, j] - q1[a, j]
                 q1[a, j] = q[a, j]
+        h2[0] = dt  # and the next qdd waits for a known spacing on both sides
         return
     elif dt <= 0.0:
         return
@@ -80,10 +80,11 @@ def second_difference_kernel(q, state, n_seen, period, filt, dt):
             elif n_seen == 1:
                 q2[a, j] = q1[a, j]
             qd[a, j] = (q[a, j] - q1[a, j]) / dt
-            raw = second_difference_rate(q[a, j], q1[a, j], q2[a, j], dt, h2[0])
-            if filt.shape[0]:
-                raw = biquad_gap(filt, filt_state[2 * a + j], raw, steps)
-            qdd[a, j] = raw
+            if h2[0] == h2[0]:
+                raw = second_difference_rate(q[a, j], q1[a, j], q2[a, j], dt, h2[0])
+                if filt.shape[0]:
+                    raw = biquad_gap(filt, filt_state[2 * a + j], raw, steps)
+                qdd[a, j] = raw
             q2[a, j] = q1[a, j]
             q1[a, j] = q[a, j]
     h2[0] = dt
