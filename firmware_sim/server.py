@@ -156,36 +156,43 @@ class StandInServer:
         period = self.links.period_s
         lines = [ln for ln in (self.bridge_line, self.chain_line) if ln is not None]
         fds = [ln.master for ln in lines]
-        next_tick = time.monotonic() + period
+        self._next_tick = time.monotonic() + period
         if self.events is not None:
             self.events.write({"event": "start", "t": self.standin.plant.t, "period_s": period,
                                "watchdog_s": self.bridge.watchdog_s, "pid": os.getpid()})
         while not stop.is_set():
             now = time.monotonic()
-            wake = min([next_tick] + [d for d in (ln.next_due() for ln in lines) if d])
+            wake = min([self._next_tick] + [d for d in (ln.next_due() for ln in lines) if d])
             if wake > now:
                 select.select(fds, [], [], wake - now)
-                now = time.monotonic()
-            if now - next_tick > MAX_CATCH_UP_S:
-                self.lost_s += now - next_tick
-                next_tick = now
-            # Every tick due runs before the host is answered: after a stall of this process
-            # its answers then carry the plant at the time they are given, as those of a
-            # board whose clock never stopped (answered first, they would carry the plant of
-            # before the stall, and the ticks caught up after them would reach the host as
-            # a burst of motion in a few of its periods).
-            while now >= next_tick:
-                if now - next_tick > period:
-                    self.late_ticks += 1
-                self._tick()
-                next_tick += period
-            self._serve(now)
+            self._serve(self._catch_up())
+
+    def _catch_up(self) -> float:
+        """Run every tick due by now; returns now (monotonic s).
+
+        Every tick due runs before the host is answered (here and before each answer): after
+        a stall of this process its answers then carry the plant at the time they are given,
+        as those of a board whose clock never stopped (answered first, they would carry the
+        plant of before the stall, and the ticks caught up after them would reach the host
+        as a burst of motion in a few of its periods)."""
+        period = self.links.period_s
+        now = time.monotonic()
+        if now - self._next_tick > MAX_CATCH_UP_S:
+            self.lost_s += now - self._next_tick
+            self._next_tick = now
+        while now >= self._next_tick:
+            if now - self._next_tick > period:
+                self.late_ticks += 1
+            self._tick()
+            self._next_tick += period
+        return now
 
     def _serve(self, now: float):
         s = self.standin
         data = self.bridge_line.receive(now)
         if data:
             for codes in self.bridge.receive(data, s.plant.t):
+                self._catch_up()
                 s.set_dac(codes)
                 last = s.last
                 self.bridge_line.send(self.bridge.reply(last.counters, last.adc, last.status,
