@@ -165,18 +165,22 @@ class StandInServer:
             wake = min([self._next_tick] + [d for d in (ln.next_due() for ln in lines) if d])
             if wake > now:
                 select.select(fds, [], [], wake - now)
-            self._serve(self._catch_up())
+            self._serve(self._catch_up(behind_only=True))
+            self._catch_up()
 
-    def _catch_up(self) -> float:
-        """Run every tick due by now; returns now (monotonic s).
+    def _catch_up(self, behind_only: bool = False) -> float:
+        """Run every tick due by now; returns now (monotonic s). behind_only: only when more
+        than a period behind (a stall of this process), otherwise nothing.
 
-        Every tick due runs before the host is answered (here and before each answer): after
-        a stall of this process its answers then carry the plant at the time they are given,
-        as those of a board whose clock never stopped (answered first, they would carry the
-        plant of before the stall, and the ticks caught up after them would reach the host
-        as a burst of motion in a few of its periods)."""
+        After a stall the ticks due run before the host is answered (here and before each
+        answer): the answers then carry the plant at the time they are given, as those of a
+        board whose clock never stopped (answered first, they would carry the plant of
+        before the stall, and the ticks caught up after them would reach the host as a
+        burst of motion in a few of its periods)."""
         period = self.links.period_s
         now = time.monotonic()
+        if behind_only and now - self._next_tick <= period:
+            return now
         if now - self._next_tick > MAX_CATCH_UP_S:
             self.lost_s += now - self._next_tick
             self._next_tick = now
@@ -192,7 +196,7 @@ class StandInServer:
         data = self.bridge_line.receive(now)
         if data:
             for codes in self.bridge.receive(data, s.plant.t):
-                self._catch_up()
+                self._catch_up(behind_only=True)
                 s.set_dac(codes)
                 last = s.last
                 self.bridge_line.send(self.bridge.reply(last.counters, last.adc, last.status,
