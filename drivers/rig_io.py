@@ -6,6 +6,7 @@ through a board counter; a joint on a CiA-402 drive (`drive = "cia402"` in the r
 description) takes its torque and gives its angle through its PDOs on CAN.
 """
 
+import math
 import time
 from typing import TYPE_CHECKING
 
@@ -128,6 +129,9 @@ class RigIO(RigInterface):
         self._timed = hasattr(board, "rx_time")  # the board says when its answers came
         if self._timed:
             self.measurement.frame_age_s = 0.0
+        self._period = board.period_s  # s, the board's sampling clock (None: unknown)
+        self._sample_time = None  # the board's sample_time of the frame in use
+        self._late = 0  # the board's late_answers when the frame in use came
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
         self.clamped = 0  # ticks where a command exceeded a torque limit
         # command_kernel without numba's per-call dispatch (drivers.compiled), while write
@@ -240,6 +244,7 @@ class RigIO(RigInterface):
             else:
                 m = self.measurement
                 m.stale_frames += 1
+                m.sample_dt_s = 0.0
                 if self._timed and self.board.rx_time is not None:
                     m.frame_age_s = time.monotonic() - self.board.rx_time
         return self.measurement
@@ -275,14 +280,39 @@ class RigIO(RigInterface):
 
     def _receive(self, frame: BoardFrame):
         m = self.measurement
-        if self._seq is not None:  # kept as a number: the transport may reuse the frame
+        late = self.board.late_answers
+        if self._seq is None:
+            m.sample_dt_s = self._period
+            self._late = late
+        else:  # kept as a number: the transport may reuse the frame
             gap = (frame.seq - self._seq) % 65536
-            m.lost_frames += max(0, gap - 1)
-            if gap and self._timed:
-                m.frame_age_s = 0.0
+            if gap:
+                # answers the board skipped as late filled part of the gap: not lost (those
+                # skipped while the frame was repeated count here too)
+                m.lost_frames += max(0, gap - 1 - (late - self._late))
+                self._late = late
+                if self._timed:
+                    m.frame_age_s = 0.0
+            m.sample_dt_s = self._sample_dt() if gap else 0.0
+        self._sample_time = getattr(self.board, "sample_time", None)
         self.frame = frame
         m.seq = self._seq = frame.seq
         self._convert()
+
+    def _sample_dt(self) -> float | None:
+        """The time of a new frame's sample after the last one's (s): the whole number of
+        board periods (at least one) nearest the time between the frames they answer; one
+        period when the board does not time its frames; NaN when the board does not know
+        either sample's time; None without a period."""
+        period = self._period
+        if period is None:
+            return None
+        t, last = getattr(self.board, "sample_time", None), self._sample_time
+        if t is None or last is None:
+            return period
+        if math.isnan(t) or math.isnan(last):
+            return math.nan
+        return period * max(1, round((t - last) / period))
 
     def _convert(self):
         m, f = self.measurement, self.frame

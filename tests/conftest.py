@@ -19,6 +19,7 @@ TIERS = {
     "test_export.py": "cli",
     "test_ekf.py": "unit",
     "test_filters.py": "unit",
+    "test_stalls.py": "unit",
     "test_identification.py": "unit",
     "test_impedance.py": "unit",
     "test_kinematics.py": "unit",
