@@ -9,6 +9,7 @@ COMMANDS = {
     "sim": ("hil.tools.sim", "run the stand-in of the rig as its own process (ptys, CAN server)"),
     "run": ("hil.experiment.runner", "run an experiment setup headless and print its summary"),
     "export": ("hil.tools.export", "a run's trace as txt, csv, mat, h5, mcap or mf4"),
+    "plot": ("hil.tools.plot", "a run's figure: the XY paths, targets, obstacles (png or svg)"),
     "vars": ("hil.tools.vars", "the symbol table of a setup (TRACE30's .MAP)"),
     "schema": ("hil.tools.schema", "the setup file's JSON Schema (--markdown: its key table)"),
     "clean": ("hil.tools.clean", "remove shared memory left by runs whose processes all died"),

@@ -18,14 +18,19 @@ from fastapi import FastAPI, HTTPException
 from fastapi.responses import FileResponse, HTMLResponse, Response
 
 import hil
+from hil.errors import NotFound
+from hil.experiment.rundir import RunDirectory
 from hil.loop import shm
 from hil.service import errors
+from hil.service.frames import TicketStore
 from hil.service.runs import Rig, RunManager, prune
 from hil.service.runs_api import router as runs_router
 from hil.service.security import BODY_LIMIT, Door, TokenBook, default_hosts, is_loopback
 from hil.service.setups import router as setups_router
 from hil.service.setups import setup_schema
 from hil.service.store import Store
+from hil.service.stream import StreamSource, stream_router
+from hil.service.traces import router as traces_router
 
 _logger = logging.getLogger("hil.service")
 ASSETS = Path(swagger_ui_bundle.swagger_ui_path)
@@ -66,6 +71,19 @@ class Service:
     config: ServiceConfig
     store: Store
     runs: RunManager
+    tickets: TicketStore = field(default_factory=TicketStore)
+    captures: dict = field(default_factory=dict)  # run id -> its newest capture read
+
+    def stream_source(self, run_id: str) -> StreamSource:
+        """What the stream of run `run_id` reads: the active run's session (its ring while
+        it holds it), else the run directory of an ended run; NotFound for no such run."""
+        rid = int(run_id) if run_id.isdigit() and len(run_id) < 19 else 0
+        active = self.runs.active
+        if active is not None and active.id == rid:
+            return StreamSource.of_session(active.session)
+        if rid < 1:
+            raise NotFound(f"no run {run_id!r}")
+        return StreamSource(RunDirectory(self.store.run(rid, record=False)["run_dir"]))
 
     def prune(self) -> list[int]:
         active = self.runs.active
@@ -114,6 +132,11 @@ def create_app(config: ServiceConfig) -> FastAPI:
     errors.install(app)
     app.include_router(setups_router)
     app.include_router(runs_router)
+    app.include_router(traces_router)
+    # Beyond loopback a stream needs a ticket, as a read there needs a token.
+    app.include_router(stream_router(service.stream_source, allowed_hosts=config.hosts,
+                                     tickets=service.tickets,
+                                     ticket_required=lambda: not is_loopback(config.host)))
 
     @app.get("/api/health", tags=["service"], summary="version, rig and state (no token)")
     def health() -> dict:

@@ -143,6 +143,15 @@ def run_file(request: Request, run_id: RunId, name: str) -> FileResponse:
     return FileResponse(path, filename=name)
 
 
+@router.post("/runs/{run_id}/stream-ticket",
+             summary="a ticket for one WebSocket stream of the run (docs/stream.md)")
+def stream_ticket(request: Request, run_id: RunId) -> dict:
+    _manager(request).store.run(run_id, record=False)  # NotFound for no such run
+    tickets = request.app.state.hil.tickets
+    return {"ticket": tickets.issue(str(run_id), _who(request).get("name") or ""),
+            "valid_s": tickets.ttl_s}
+
+
 @router.delete("/runs/{run_id}", status_code=204, summary="remove an ended run and its files")
 def delete_run(request: Request, run_id: RunId):
     _manager(request).delete(run_id)

@@ -23,6 +23,7 @@ import hmac
 import ipaddress
 import json
 import os
+import re
 import secrets
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -36,6 +37,8 @@ OPEN_PATHS = ("/api/health", "/docs", "/openapi.json")
 OPEN_PREFIXES = ("/docs/",)
 ESTOP = "/api/estop"  # no token: a stop must never wait for one
 ESTOP_RESET = "/api/estop/reset"  # a token, like every other write
+# A stream ticket is asked for with POST, but it only lets its holder read: a viewer's will do.
+STREAM_TICKET = re.compile(r"/api/runs/[^/]+/stream-ticket")
 
 
 def digest(token: str) -> str:
@@ -159,7 +162,8 @@ class Door:
         needs = self._needs(path, method, write)
         auth = headers.get("authorization")
         if needs or auth is not None:
-            refused = self._check(auth, write, needs, who)
+            reads_only = not write or STREAM_TICKET.fullmatch(path) is not None
+            refused = self._check(auth, needs, who, reads_only)
             if refused is not None:
                 return await _reply(send, *refused)
         if not write:
@@ -173,7 +177,7 @@ class Door:
             return False
         return write or not self.loopback
 
-    def _check(self, auth, write: bool, needs: bool, who: dict):
+    def _check(self, auth, needs: bool, who: dict, reads_only: bool):
         """None when the request may go on, else (status, body, headers) of the refusal."""
         scheme, _, token = (auth or "").partition(" ")
         if auth is None or scheme.lower() != "bearer" or not token.strip():
@@ -186,7 +190,7 @@ class Door:
         if found is None:
             return 403, {"error": "Forbidden", "detail": "the token is not one of this "
                                                          "service's"}, []
-        if write and needs and found["role"] == VIEWER:
+        if needs and not reads_only and found["role"] == VIEWER:
             return 403, {"error": "Forbidden", "detail": (
                 f"token {found['name']!r} is a viewer's: it reads, it changes nothing")}, []
         who.update(name=found["name"], role=found["role"])

@@ -19,6 +19,7 @@ import httpx
 import uvicorn
 
 from hil.service.app import GB, ServiceConfig, create_app, service_log
+from hil.service.frames import listening_socket
 from hil.service.runs import ROOT, Rig
 from hil.service.security import new_token, write_token
 
@@ -137,13 +138,22 @@ def main(argv=None) -> int:
     auth = f"$(cat {data / 'token'})" if token is None else "$HIL_TOKEN"
     _say(f"API docs  {base}/docs\n  the API   {base}/api (health: {base}/api/health)\n"
          f"  try       curl -s -H \"Authorization: Bearer {auth}\" {base}/api/runs")
+    try:  # its connections' send buffers fixed, so a stalled stream is told what it lost
+        sock = listening_socket(args.host, args.port)
+    except OSError as exc:
+        print(f"hil serve: --port: cannot listen on {shown}:{args.port} ({exc.strerror})",
+              file=sys.stderr)
+        return 2
+    # No per-message deflate: compressing every stream frame costs CPU the loop shares.
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port,
                                            log_config=None, access_log=False,
+                                           ws_per_message_deflate=False,
                                            timeout_graceful_shutdown=60))
     if args.demo:
         threading.Thread(target=_demo, args=(base, config.token, server), daemon=True,
                          name="hil-demo").start()
-    server.run()
+    with sock:
+        server.run(sockets=[sock])
     return 0
 
 

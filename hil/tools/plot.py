@@ -1,0 +1,60 @@
+"""`hil plot RUN_DIR [--format png|svg] [-o FILE]`: the run's figure (hil.experiment.figure):
+both end-effectors' XY paths with the targets, each phase's straight segment, the obstacles,
+the payload's string, the bases and the arms at the final pose. Prints the path written; exit
+0, or 2 with the option and the reason for a refused one."""
+
+import argparse
+import sys
+from pathlib import Path
+
+from hil.errors import FieldError, SetupInvalid
+from hil.experiment.figure import FIGURE_FORMATS, save_figure
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise _UsageError(message)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hil plot", description=__doc__.split("\n\n")[0].split(": ", 1)[-1],
+                epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (`hil run --out`)")
+    p.add_argument("--format", choices=FIGURE_FORMATS, default="png",
+                   help="png (640 x 480 pixels, the default) or svg")
+    p.add_argument("-o", "--output", type=Path, default=None,
+                   help="the file to write (default RUN_DIR.<format>, beside the run "
+                        "directory)")
+    return p
+
+
+def _refuse(e: FieldError) -> int:
+    print(f"hil plot: {e.field}: {e.reason}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    try:
+        args = parser().parse_args(sys.argv[1:] if argv is None else argv)
+    except _UsageError as exc:  # "argument --name: why" names its option
+        option, _, why = str(exc).removeprefix("argument ").partition(": ")
+        return _refuse(FieldError(option.split("/")[-1], why) if why
+                       else FieldError("arguments", str(exc)))
+    run = Path(args.run_dir).resolve()
+    out = args.output if args.output is not None else run.with_name(f"{run.name}.{args.format}")
+    if out.is_dir() or not out.absolute().parent.is_dir():
+        return _refuse(FieldError("--output", f"{out}: not a file in an existing folder"))
+    try:
+        path = save_figure(args.run_dir, out, args.format)
+    except SetupInvalid as exc:
+        for e in exc.errors:
+            print(f"hil plot: {e.field}: {e.reason}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        return _refuse(FieldError("--output", f"{out}: {exc.strerror or exc}"))
+    print(path)
+    return 0
