@@ -85,10 +85,12 @@ class Service:
             raise NotFound(f"no run {run_id!r}")
         return StreamSource(RunDirectory(self.store.run(rid, record=False)["run_dir"]))
 
-    def prune(self) -> list[int]:
+    def prune(self, ended: bool = False) -> list[int]:
+        """Keep the disk budget; `ended`: called by the active run's thread once its record is
+        stored (no other run can start before that thread is gone, so none is active)."""
         active = self.runs.active
         return prune(self.store, self.config.disk_budget,
-                     None if active is None or active.ended else active.id)
+                     None if ended or active is None or active.ended else active.id)
 
 
 def service_log(data_dir: Path) -> logging.Handler:
@@ -107,7 +109,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
     interrupted = store.mark_interrupted()
     runs = RunManager(store, config.rig, data / "runs", loosest_profile=config.profile)
     service = Service(config, store, runs)
-    runs.on_end = service.prune
+    runs.on_end = lambda: service.prune(ended=True)
     if interrupted:
         _logger.info("runs left live by an earlier service, now interrupted: %s", interrupted)
 
