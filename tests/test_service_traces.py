@@ -30,6 +30,7 @@ from websockets.sync.client import connect
 from hil.loop.trace_file import load_trace
 from hil.service.app import ServiceConfig, create_app
 from hil.service.frames import decode
+from hil.service.security import VIEWER, digest
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -158,6 +159,11 @@ def test_a_ticket_is_needed_beyond_loopback(tmp_path):
     assert client.post("/api/runs/1/stream-ticket").status_code == 401
     assert client.post("/api/runs/1/stream-ticket",
                        headers={"authorization": "Bearer t0k3n"}).status_code == 404
+    # A viewer's token passes the door for a ticket (404: no run 1), not for a write.
+    app.state.hil.store.add_token("wall", digest("v1ewer"), VIEWER)
+    viewer = {"authorization": "Bearer v1ewer"}
+    assert client.post("/api/runs/1/stream-ticket", headers=viewer).status_code == 404
+    assert client.post("/api/runs/1/stop", headers=viewer).status_code == 403
 
 
 def test_the_symbol_table_live_and_after(service, run):

@@ -5,10 +5,11 @@ before any body is parsed (docs/service.md "Security"):
    address; `hil serve --allowed-host`), else 421: no page of another site reaches the
    service through DNS rebinding. WebSockets also need an allowed `Origin` (`origin_allowed`).
 2. Every call that changes anything needs `Authorization: Bearer TOKEN`: none 401, one that
-   is not known 403, a viewer token 403 (read-only). Reads (GET, HEAD) are open while the
-   service is bound to loopback and need a token (a viewer's will do) when it is bound beyond.
-   `/api/health`, the `/docs` page, its assets and the OpenAPI document are always open (they
-   hold no data); `POST /api/estop` needs no token, ever (its reset does).
+   is not known 403, a viewer token 403 (read-only; it may ask for a stream ticket, which
+   only lets it read). Reads (GET, HEAD) are open while the service is bound to loopback and
+   need a token (a viewer's will do) when it is bound beyond. `/api/health`, the `/docs`
+   page, its assets and the OpenAPI document are always open (they hold no data); `POST
+   /api/estop` needs no token, ever (its reset does).
 3. A body is read here, counted on the bytes that arrive (a chunked upload too), and refused
    with 413 past the limit (1 MiB by default) before the route sees any of it.
 
