@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
@@ -94,6 +95,7 @@ def _setup_of(out: RunDirectory) -> Setup:
 def draw(setup: Setup, paths: RunPaths, title: str | None = None) -> Figure:
     """The figure of the module's docstring for a run of `setup` that went along `paths`."""
     fig = Figure(figsize=SIZE_IN, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)  # no pyplot: no global figure state, no GUI backend in a service
     ax = fig.add_subplot()
     kins = rig_kinematics()
     for obstacle in setup.obstacles:

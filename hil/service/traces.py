@@ -1,4 +1,4 @@
-"""A run's trace routes (docs/service.md "Traces"): its symbol table, the loop's triggers and
+"""A run's trace routes (docs/service.md "The routes"): its symbol table, the loop's triggers and
 their captures, the trace in every export format (hil.experiment.export, the exporters of `hil
 export`) and the run's figure (hil.experiment.figure, the drawing of `hil plot`).
 
@@ -169,8 +169,8 @@ def latest_capture(request: Request, run_id: RunId) -> dict:
 
 
 def _read_capture(active) -> dict | None:
-    loop = active.session.loop
-    table = loop.symbols
+    loop = active.session.loop  # None until the session has started its loop
+    table = None if loop is None else loop.symbols
     if table is None:
         return None
     with contextlib.suppress(FileNotFoundError, ValueError), \
