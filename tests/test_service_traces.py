@@ -12,6 +12,7 @@ import io
 import json
 import threading
 import time
+import tomllib
 import xml.etree.ElementTree as ET
 
 import h5py
@@ -263,6 +264,15 @@ def test_a_range_and_max_points(service, run, tmp_path):
     assert set(np.diff(ticks)) == {step} and len(range(500, 1501, step - 1)) > 100
     trace = run["trace"]
     np.testing.assert_array_equal(columns["left.x"], trace["left.x"][ticks])
+    # The metadata of that export (what `hil export` writes beside a CSV).
+    meta = service.http.get(f"/api/runs/{run['id']}/trace.json", params={
+        "channels": ",".join(EXPORTED), "from_s": 0.5, "to_s": 1.5, "max_points": 100}).json()
+    assert [c["name"] for c in meta["columns"]] == list(columns)
+    units = {c["name"]: c["unit"] for c in meta["columns"]}
+    assert [units[n] for n in EXPORTED] == [trace.unit(n) for n in EXPORTED]
+    assert meta["range"]["rows"] == len(ticks) and meta["range"]["first_tick"] == 500
+    spec = tomllib.loads(EXAMPLE.read_text())
+    assert meta["setup"]["obstacles"][0]["position"] == spec["obstacles"][0]["position"]
 
 
 def test_export_refusals(service, run):

@@ -16,12 +16,12 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.background import BackgroundTask
 
 from hil.errors import FieldError, IllegalStateMove, NotFound, SetupInvalid
-from hil.experiment.export import FORMATS, export
+from hil.experiment.export import FORMATS, ExportSource, export
 from hil.experiment.figure import FIGURE_FORMATS, save_figure
 from hil.experiment.rundir import RunDirectory
 from hil.loop.trace_file import read_header
@@ -196,27 +196,40 @@ def _json_values(values: np.ndarray) -> list:
     return [v if math.isfinite(v) else None for v in values.tolist()]
 
 
+def _options(channels, from_s, to_s, max_points) -> dict:
+    return {"channels": None if channels is None else [c for c in channels.split(",") if c],
+            "from_s": from_s, "to_s": to_s, "max_points": max_points}
+
+
+Channels = Annotated[str | None, Query(
+    description="comma-separated names or globs (left.*); default every one")]
+FromS = Annotated[float | None, Query(ge=0, allow_inf_nan=False,
+                                      description="first nominal time (s)")]
+ToS = Annotated[float | None, Query(ge=0, allow_inf_nan=False,
+                                    description="last nominal time (s)")]
+MaxPoints = Annotated[int | None, Query(ge=1, le=MAX_ID,
+                                        description="at most this many ticks (every n-th)")]
+
+
+# Before trace.{fmt}, which would take `json` as a format and refuse it.
+@router.get("/runs/{run_id}/trace.json",
+            summary="the metadata every export carries (the text and CSV sidecar)")
+def trace_meta(request: Request, run_id: RunId, channels: Channels = None,
+               from_s: FromS = None, to_s: ToS = None, max_points: MaxPoints = None) -> Response:
+    out = _trace_dir(request, run_id)
+    src = ExportSource(out.path, **_options(channels, from_s, to_s, max_points))
+    return Response(src.meta_json(), media_type="application/json")
+
+
 @router.get("/runs/{run_id}/trace.{fmt}", response_class=FileResponse,
             summary="the trace as txt, csv, mat, h5, mcap or mf4 (docs/export.md)")
-def trace_export(request: Request, run_id: RunId, fmt: ExportFormat,
-                 channels: Annotated[str | None, Query(
-                     description="comma-separated names or globs (left.*); default every one")]
-                 = None,
-                 from_s: Annotated[float | None, Query(ge=0, allow_inf_nan=False,
-                                                       description="first nominal time (s)")]
-                 = None,
-                 to_s: Annotated[float | None, Query(ge=0, allow_inf_nan=False,
-                                                     description="last nominal time (s)")]
-                 = None,
-                 max_points: Annotated[int | None, Query(
-                     ge=1, le=MAX_ID, description="at most this many ticks (every n-th)")]
-                 = None) -> FileResponse:
+def trace_export(request: Request, run_id: RunId, fmt: ExportFormat, channels: Channels = None,
+                 from_s: FromS = None, to_s: ToS = None,
+                 max_points: MaxPoints = None) -> FileResponse:
     out = _trace_dir(request, run_id)
-    wanted = None if channels is None else [c for c in channels.split(",") if c]
-    name = f"run-{run_id}.{fmt}"
-    return _send_file(out, lambda path: export(out.path, fmt, path, channels=wanted,
-                                               from_s=from_s, to_s=to_s,
-                                               max_points=max_points), name, fmt)
+    options = _options(channels, from_s, to_s, max_points)
+    return _send_file(out, lambda path: export(out.path, fmt, path, **options),
+                      f"run-{run_id}.{fmt}", fmt)
 
 
 @router.get("/runs/{run_id}/figure.{fmt}", response_class=FileResponse,
