@@ -5,10 +5,11 @@ before any body is parsed (docs/service.md "Security"):
    address; `hil serve --allowed-host`), else 421: no page of another site reaches the
    service through DNS rebinding. WebSockets also need an allowed `Origin` (`origin_allowed`).
 2. Every call that changes anything needs `Authorization: Bearer TOKEN`: none 401, one that
-   is not known 403, a viewer token 403 (read-only). Reads (GET, HEAD) are open while the
-   service is bound to loopback and need a token (a viewer's will do) when it is bound beyond.
-   `/api/health`, the `/docs` page, its assets and the OpenAPI document are always open (they
-   hold no data); `POST /api/estop` needs no token, ever (its reset does).
+   is not known 403, a viewer token 403 (read-only; it may ask for a stream ticket, which
+   only lets it read). Reads (GET, HEAD) are open while the service is bound to loopback and
+   need a token (a viewer's will do) when it is bound beyond. `/api/health`, the `/docs`
+   page, its assets and the OpenAPI document are always open (they hold no data); `POST
+   /api/estop` needs no token, ever (its reset does).
 3. A body is read here, counted on the bytes that arrive (a chunked upload too), and refused
    with 413 past the limit (1 MiB by default) before the route sees any of it.
 
@@ -23,6 +24,7 @@ import hmac
 import ipaddress
 import json
 import os
+import re
 import secrets
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -36,6 +38,8 @@ OPEN_PATHS = ("/api/health", "/docs", "/openapi.json")
 OPEN_PREFIXES = ("/docs/",)
 ESTOP = "/api/estop"  # no token: a stop must never wait for one
 ESTOP_RESET = "/api/estop/reset"  # a token, like every other write
+# A stream ticket is asked for with POST, but it only lets its holder read: a viewer's will do.
+STREAM_TICKET = re.compile(r"/api/runs/[^/]+/stream-ticket")
 
 
 def digest(token: str) -> str:
@@ -159,7 +163,8 @@ class Door:
         needs = self._needs(path, method, write)
         auth = headers.get("authorization")
         if needs or auth is not None:
-            refused = self._check(auth, write, needs, who)
+            reads_only = not write or STREAM_TICKET.fullmatch(path) is not None
+            refused = self._check(auth, needs, who, reads_only)
             if refused is not None:
                 return await _reply(send, *refused)
         if not write:
@@ -173,7 +178,7 @@ class Door:
             return False
         return write or not self.loopback
 
-    def _check(self, auth, write: bool, needs: bool, who: dict):
+    def _check(self, auth, needs: bool, who: dict, reads_only: bool):
         """None when the request may go on, else (status, body, headers) of the refusal."""
         scheme, _, token = (auth or "").partition(" ")
         if auth is None or scheme.lower() != "bearer" or not token.strip():
@@ -186,7 +191,7 @@ class Door:
         if found is None:
             return 403, {"error": "Forbidden", "detail": "the token is not one of this "
                                                          "service's"}, []
-        if write and needs and found["role"] == VIEWER:
+        if needs and not reads_only and found["role"] == VIEWER:
             return 403, {"error": "Forbidden", "detail": (
                 f"token {found['name']!r} is a viewer's: it reads, it changes nothing")}, []
         who.update(name=found["name"], role=found["role"])
