@@ -22,10 +22,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hil.experiment.software import software_version  # noqa: E402
 from hil.sweep.engine import check_workers, open_client, run_tasks  # noqa: E402
 from hil.sweep.point import make_task  # noqa: E402
 from hil.sweep.spec import SweepSpec  # noqa: E402
-from hil.sweep.version import point_key, software_version  # noqa: E402
+from hil.sweep.version import point_key  # noqa: E402
 
 BASE = ROOT / "examples" / "thesis" / "fig5-47-a-full-gain-no-predictor.toml"
 

@@ -11,9 +11,7 @@ a run may ask for one no looser unless `hil serve --profile` allowed that one.
 """
 
 import contextlib
-import importlib.metadata
 import logging
-import subprocess
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ from hil.experiment.claim import claim_connection
 from hil.experiment.rundir import RunDirectory
 from hil.experiment.session import RunSession
 from hil.experiment.setup import setup_from_dict
+from hil.experiment.software import software_version
 from hil.loop.states import TRANSITIONS
 from hil.outcome import RunState
 from hil.safety.profiles import DEFAULTS, PROFILE_NAMES, PROFILES
@@ -31,31 +30,16 @@ from hil.standin import SimProcess
 
 _logger = logging.getLogger("hil.service")
 ROOT = Path(__file__).resolve().parent.parent.parent
-PACKAGE = "dual-arm-hil"
 # The moves a caller can ask for: command -> the state it leads to.
 MOVES = {"hold": RunState.HELD, "resume": RunState.RUNNING, "stop": RunState.STOPPING}
 LIVE_SYMBOLS = {"late_ticks": "loop.late_ticks", "overruns": "loop.overruns",
                 "compute_us": "loop.compute_us", "lateness_us": "loop.lateness_us"}
 
 
-def software_version() -> dict:
-    """The package's version, and the git commit and dirty flag of the checkout it runs from
-    (None outside a git checkout)."""
-    try:
-        version = importlib.metadata.version(PACKAGE)
-    except importlib.metadata.PackageNotFoundError:
-        version = None
-    commit = dirty = None
-    with contextlib.suppress(OSError, subprocess.SubprocessError):
-        got = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=10)
-        if got.returncode == 0:
-            commit = got.stdout.strip()
-            status = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain",
-                                     "--untracked-files=no"], capture_output=True, text=True,
-                                    timeout=10)
-            dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
-    return {"package_version": version, "git_commit": commit, "git_dirty": dirty}
+def _version_columns() -> dict:
+    """The run's software (hil.experiment.software) as the store's columns."""
+    v = software_version()
+    return {"package_version": v["package"], "git_commit": v["commit"], "git_dirty": v["dirty"]}
 
 
 class Rig:
@@ -178,7 +162,7 @@ class RunManager:
                 setup_version=stored["version"], duration_s=request.duration_s,
                 paced=bool(request.paced or free), mode="free" if free else "lockstep",
                 rig=self.rig.name, profile=profile, seed=setup.seed, run_dir="",
-                started_by=who.get("name"), client=who.get("client"), **software_version())
+                started_by=who.get("name"), client=who.get("client"), **_version_columns())
             out = RunDirectory(self.runs_dir / f"{run_id:06d}-{stored['name']}")
             self.store.update_run(run_id, run_dir=str(out.path))
             try:

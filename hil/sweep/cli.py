@@ -17,12 +17,13 @@ from pathlib import Path
 from distributed.security import Security
 
 from hil.errors import SetupInvalid
+from hil.experiment.software import software_version
 from hil.sweep.engine import WorkersRefused, check_workers, dashboard_of, open_client, run_tasks
 from hil.sweep.point import make_task
 from hil.sweep.progress import Progress
 from hil.sweep.results import Results
 from hil.sweep.spec import load_spec
-from hil.sweep.version import point_key, software_version, version_text
+from hil.sweep.version import point_key, version_text
 
 ROW_COLUMNS = ("state", "fault", "fault_detail")
 

@@ -18,8 +18,9 @@ from distributed import Client, KilledWorker, LocalCluster, as_completed
 from distributed.security import Security
 
 from hil.errors import HilError
+from hil.experiment.software import software_version
 from hil.sweep.point import VersionMismatch, lost_row, run_point
-from hil.sweep.version import software_version, version_text
+from hil.sweep.version import version_text
 
 # One thread per worker and none more below it: a point is one single-threaded lockstep run.
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",

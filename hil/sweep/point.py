@@ -14,9 +14,10 @@ import numpy as np
 from hil.experiment.metrics import evaluate_expectations
 from hil.experiment.session import run_setup
 from hil.experiment.setup import EXPECT_KEYS, setup_from_dict
+from hil.experiment.software import software_version
 from hil.outcome import FaultCode, RunState
 from hil.sweep.metrics import metric_value
-from hil.sweep.version import software_version, version_text
+from hil.sweep.version import version_text
 
 # Columns that differ between two runs of the same point: the comparisons leave them out.
 TIMING_COLUMNS = ("time_run_s", "time_task_s", "time_done_unix")

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import FieldError, SetupInvalid
-from hil.experiment.export.software import software_version
 from hil.experiment.rundir import MARKER, RunDirectory, is_run_directory
+from hil.experiment.software import software_version
 from hil.loop.trace_file import Trace, load_trace
 
 FORMAT, VERSION = "hil-export", 1
