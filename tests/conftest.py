@@ -85,6 +85,7 @@ TIERS = {
     "test_run_signals.py": "cli",
     "test_run_user_errors.py": "cli",
     "test_service_stream.py": "cli",
+    "test_service_estop.py": "cli",
     "test_sweep.py": "cli",
     "test_service_api.py": "cli",
     "test_service_fuzz.py": "cli",

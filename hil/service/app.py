@@ -22,6 +22,7 @@ from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
 from hil.loop import shm
 from hil.service import errors
+from hil.service.estop import router as estop_router
 from hil.service.frames import TicketStore
 from hil.service.runs import Rig, RunManager, prune
 from hil.service.runs_api import router as runs_router
@@ -107,7 +108,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
     data = Path(config.data_dir)
     store = Store(data)
     interrupted = store.mark_interrupted()
-    runs = RunManager(store, config.rig, data / "runs", loosest_profile=config.profile)
+    runs = RunManager(store, config.rig, data / "runs", loosest_profile=config.profile,
+                      estop_dir=data)
     service = Service(config, store, runs)
     runs.on_end = lambda: service.prune(ended=True)
     if interrupted:
@@ -134,6 +136,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
     errors.install(app)
     app.include_router(setups_router)
     app.include_router(runs_router)
+    app.include_router(estop_router)
     app.include_router(traces_router)
     # Beyond loopback a stream needs a ticket, as a read there needs a token.
     app.include_router(stream_router(service.stream_source, allowed_hosts=config.hosts,
@@ -148,7 +151,8 @@ def create_app(config: ServiceConfig) -> FastAPI:
                 "rig_name": config.rig.name, "profile": config.rig.default_profile,
                 "loosest_profile": runs.loosest.name,
                 "state": "idle" if live is None else live["state"],
-                "run": None if live is None else active.id}
+                "run": None if live is None else active.id,
+                "estop_latched": runs.estop_latch.latched is not None}
 
     @app.get("/docs", include_in_schema=False)
     def docs() -> HTMLResponse:

@@ -25,6 +25,7 @@ from hil.experiment.software import software_version
 from hil.loop.states import TRANSITIONS
 from hil.outcome import RunState
 from hil.safety.profiles import DEFAULTS, PROFILE_NAMES, PROFILES
+from hil.service.estop import EStopLatch, stop_session
 from hil.service.store import METRIC_KEYS, Store, utc_now
 from hil.standin import SimProcess
 
@@ -116,13 +117,14 @@ class RunManager:
     """The runs of the service's rig, in the store; at most one active."""
 
     def __init__(self, store: Store, rig: Rig, runs_dir, *, loosest_profile: str | None = None,
-                 on_end=None):
+                 on_end=None, estop_dir=None):
         self.store, self.rig = store, rig
         self.runs_dir = Path(runs_dir)
         self.loosest = PROFILES[loosest_profile or rig.default_profile]
         self.on_end = on_end  # called (no arguments) after each run's record is stored
         self._lock = threading.Lock()
         self.active: ActiveRun | None = None
+        self.estop_latch = EStopLatch(self.runs_dir.parent if estop_dir is None else estop_dir)
 
     # -- start ------------------------------------------------------------------------------
     def check_profile(self, name: str | None, field: str):
@@ -147,6 +149,10 @@ class RunManager:
         self.check_profile(request.profile, "profile")
         self.check_profile(setup.profile, "setup.profile")
         with self._lock:
+            latched = self.estop_latch.latched
+            if latched is not None:
+                raise Busy("the e-stop is latched: nothing moves until POST /api/estop/reset "
+                           "(with a token)", holder={"estop": latched})
             current = self.active
             if current is not None and not current.ended:
                 state = current.live()["state"]
@@ -222,6 +228,26 @@ class RunManager:
                   "field": error.field, "reason": error.reason}
         self.store.update_run(run_id, state=RunState.INVALID.label, ended_utc=utc_now(),
                               record=record, fault_detail=error.reason)
+
+    # -- the e-stop (hil.service.estop) ----------------------------------------------------
+    def estop(self, who: dict) -> dict:
+        """Latch the e-stop and raise the active run's loop flag; always accepted."""
+        with self._lock:
+            latch = self.estop_latch.latch(who)
+            active = self.active
+        reached = None
+        if active is not None and not active.ended:
+            reached = stop_session(active.session, lambda: active.ended)
+            _logger.warning("e-stop by %s (%s): run %s %s", who.get("name"), who.get("client"),
+                            active.id, "flag raised" if reached else "flag raised once its "
+                            "loop has one")
+        return {"accepted": True, "latch": latch, "run": None if reached is None else active.id}
+
+    def estop_reset(self, who: dict) -> dict:
+        """Clear the latch (the route needs a token); what it was."""
+        was = self.estop_latch.reset()
+        _logger.warning("e-stop reset by %s (%s)", who.get("name"), who.get("client"))
+        return {"latched": False, "was": was}
 
     # -- while it goes ----------------------------------------------------------------------
     def _live(self, run_id: int) -> ActiveRun | None:

@@ -159,6 +159,9 @@ class Door:
                 return await send({"type": "websocket.close", "code": 1008})
             return await self.app(scope, receive, send)  # the stream route checks its ticket
         path, method = scope["path"], scope["method"]
+        if path == ESTOP and method == "POST":  # always accepted: a token only names who
+            self._check(headers.get("authorization"), False, who, True)
+            return await self.app(scope, receive, send)  # its route reads no body
         write = method not in READS
         needs = self._needs(path, method, write)
         auth = headers.get("authorization")
@@ -174,8 +177,6 @@ class Door:
     def _needs(self, path: str, method: str, write: bool) -> bool:
         if path in OPEN_PATHS or path.startswith(OPEN_PREFIXES):
             return write  # nothing writes there: a write is refused like any other
-        if path == ESTOP and method == "POST":
-            return False
         return write or not self.loopback
 
     def _check(self, auth, needs: bool, who: dict, reads_only: bool):
