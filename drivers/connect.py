@@ -19,11 +19,9 @@ the open a moment later.
 """
 
 import os
-
-import can
+import sys
 
 from drivers.bridge import BridgeBoard
-from drivers.cia402 import Cia402Chain
 from drivers.errors import LinkOpenError, RigDescriptionError
 from drivers.nsk import NskChain
 from drivers.rig import RigDescription
@@ -97,6 +95,8 @@ def open_rig_io(rig: RigDescription, connection: dict, chain_timeout_s: float = 
         if "cia402" in uses:
             c = connection["can"]
             nodes = sorted(j.axis for j in rig.joints if j.drive == "cia402")
+            from drivers.cia402 import Cia402Chain  # python-can: only a rig with CAN drives
+
             drives = _opened("can", f"{c['interface']} {c['channel']}", lambda: Cia402Chain.open(
                 c["interface"], c["channel"], nodes, **cia402_options))
         return RigIO(rig, board, chain, drives)
@@ -111,8 +111,16 @@ def _opened(link: str, address: str, open_link):
     pyserial and python-can wrap them in messages of their own)."""
     try:
         return open_link()
-    except (OSError, can.CanError) as exc:
+    except Exception as exc:
+        if not isinstance(exc, OSError | _can_error()):
+            raise
         raise LinkOpenError(link, address, _reason(exc)) from exc
+
+
+def _can_error() -> type:
+    """python-can's error class, when python-can is loaded (only a CAN link loads it)."""
+    can = sys.modules.get("can")
+    return can.CanError if can is not None else OSError
 
 
 def _reason(exc: BaseException) -> str:

@@ -14,12 +14,9 @@ import math
 import weakref
 from dataclasses import dataclass, field
 
-import can
-import canopen
 import numpy as np
 from numba import njit, typeof
 
-from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.drive import (
     ALARM_INJECTED,
     DRV_ALARMED,
@@ -329,6 +326,9 @@ class StandIn:
                         for w in cfg.joints if w.drive == "cia402"]
         self.can_network = None
         if self._cia402:
+            import can  # only a rig with CAN drives pays python-can's import (seconds)
+            import canopen
+
             bus = can.Bus(interface="virtual", channel=cfg.can_channel)
             self.can_network = canopen.Network(bus)
             self.can_network.NOTIFIER_CYCLE = 0.05  # so close() takes 50 ms, not canopen's 1 s
@@ -380,12 +380,19 @@ class StandIn:
             self.plant.record, self._board, 0, 0.0, n, self.plant.history(n), self._noise, 0,
             0.0, 0.0, self._filter.sos, self._filter.state)))
 
+    @property
+    def cia402_drives(self) -> list:
+        """The joints' CiA-402 drives (firmware_sim.cia402.Cia402Drive), in joint order."""
+        return [d for _, _, _, d in self._cia402]
+
     def _new_drive(self, w: JointWiring, on_nsk: list[JointWiring]):
         """The drive of joint w: an NSK drive on its row of the drives' table, or a CiA-402
         drive."""
         arm = self.plant.params[w.arm]
         tau_max, qd_max = arm.tau_max[w.joint], arm.qd_max[w.joint]
         if w.drive == "cia402":
+            from firmware_sim.cia402 import Cia402Drive  # canopen: only when needed
+
             return Cia402Drive(w.axis, tau_max, qd_max, w.counts_per_rev, w.direction,
                                w.origin_counts, self.faults, w.name)
         return DriveModel(tau_max=tau_max, qd_max=qd_max, counts_per_rev=w.counts_per_rev,

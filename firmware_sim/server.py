@@ -36,17 +36,14 @@ import math
 import os
 import select
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
-from can_remote import RemoteServer
 
 from firmware_sim.board import N_DAC, StandIn, StandInConfig
 from firmware_sim.bridge import BridgeDevice
-from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.links import ChainFaults, PtyLine
 
 # Behind real time by more than this, the clock is re-anchored instead of caught up in a burst
@@ -59,15 +56,6 @@ AFTER_TRIP_S = (0.5, 1.0, 2.0, 3.0)
 REST_RAD_S = 1e-3  # every |qd| below this: the plant is at rest
 SEQ_SPAN = 1 << 16  # the bridge's up frame seq wraps here
 CONTROL_HOST = "127.0.0.1"  # the control socket's address: the host is on this machine
-
-
-class CanServer(RemoteServer):
-    """python-can-remote's server, quiet about a client that vanished: a killed host ends its
-    connection with an OSError in can_remote's handler thread, which is expected here."""
-
-    def handle_error(self, request, client_address):
-        if not isinstance(sys.exc_info()[1], OSError):
-            super().handle_error(request, client_address)
 
 
 class EventLog:
@@ -126,6 +114,8 @@ class StandInServer:
             self._chain_faults = ChainFaults(s.faults, lambda: s.plant.t, config.seed + 1)
         self.can_server = None
         if s.can_network is not None:
+            from firmware_sim.can_server import CanServer  # python-can: only with CAN drives
+
             self.can_server = CanServer(self.links.can_host, self.links.can_port,
                                            interface="virtual", channel=config.can_channel)
             self._can_thread = threading.Thread(target=self.can_server.serve_forever,
@@ -142,7 +132,7 @@ class StandInServer:
         self.events = EventLog(path) if path else None
         if self.events is not None:
             s.log_outputs(self.events.write)
-        self._can_drives = [d for d in s.drives.values() if isinstance(d, Cia402Drive)]
+        self._can_drives = s.cia402_drives
         self._trips_seen = self.bridge.trips
         self._after = None  # the watchdog trip being followed: what the plant did since
         self.control = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 from drivers.bridge import BridgeBoard
-from drivers.cia402 import Cia402Chain
 from drivers.nsk import NskChain
 from drivers.rig import ARMS, RigDescription
 from drivers.rig_io import RigIO
@@ -148,7 +147,11 @@ def open_lockstep(rig: RigDescription, config: StandInConfig | None = None,
     else:
         board, chain = LockstepBoard(standin), LockstepChain(standin)
     nodes = [j.axis for j in rig.joints if j.drive == "cia402"]
-    can = Cia402Chain.open("virtual", standin.config.can_channel, nodes) if nodes else None
+    can = None
+    if nodes:
+        from drivers.cia402 import Cia402Chain  # python-can: only a rig with CAN drives
+
+        can = Cia402Chain.open("virtual", standin.config.can_channel, nodes)
     return RigIO(rig, board, chain, can), standin
 
 
