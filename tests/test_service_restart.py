@@ -53,7 +53,10 @@ def test_a_killed_service_leaves_an_interrupted_run_with_its_trace(tmp_path):
         assert not second.kill()
 
 
-def test_a_terminated_service_stops_its_run_first(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_terminated_service_stops_its_run_first(tmp_path, sig):
+    """SIGTERM, or Ctrl-C in its terminal: the run ends stopped by the service, no child
+    outlives it, and Ctrl-C gives the exit code 130 without a traceback."""
     data = tmp_path / "data"
     svc = Service(data)
     try:
@@ -62,8 +65,11 @@ def test_a_terminated_service_stops_its_run_first(tmp_path):
             rid = hil.start("jpd", duration_s=60.0)["id"]
             svc.wait_run(rid, ("running",))
     finally:
-        left = svc.kill(signal.SIGTERM)
+        left = svc.kill(sig)
     assert not left, f"processes outlived the service: {left}"
+    if sig == signal.SIGINT:
+        out = (data.parent / f"serve-{svc.port}.out").read_text()
+        assert svc.proc.returncode == 130 and "Traceback" not in out, out
     again = Service(data)
     try:
         run = again.http.get(f"/api/runs/{rid}").json()

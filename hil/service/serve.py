@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import re
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -116,6 +117,14 @@ def _demo(base: str, token: str, server: uvicorn.Server):
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     data = args.data_dir
+    shown = f"[{args.host}]" if ":" in args.host else args.host
+    try:  # first: a port in use changes nothing. Its connections' send buffers are fixed, so
+        # a stalled stream is told what it lost.
+        sock = listening_socket(args.host, args.port)
+    except OSError as exc:
+        print(f"hil serve: --port: cannot listen on {shown}:{args.port} ({exc.strerror})",
+              file=sys.stderr)
+        return 2
     data.mkdir(parents=True, exist_ok=True)
     log = service_log(data)
     for name in ("hil", "uvicorn"):
@@ -127,7 +136,6 @@ def main(argv=None) -> int:
                            allowed_hosts=tuple(args.allowed_host),
                            disk_budget=args.disk_budget)
     app = create_app(config)
-    shown = f"[{args.host}]" if ":" in args.host else args.host
     base = f"http://{'127.0.0.1' if args.host in ('0.0.0.0', '::') else shown}:{args.port}"
     if token is None:
         path = write_token(data, config.token)
@@ -138,12 +146,6 @@ def main(argv=None) -> int:
     auth = f"$(cat {data / 'token'})" if token is None else "$HIL_TOKEN"
     _say(f"API docs  {base}/docs\n  the API   {base}/api (health: {base}/api/health)\n"
          f"  try       curl -s -H \"Authorization: Bearer {auth}\" {base}/api/runs")
-    try:  # its connections' send buffers fixed, so a stalled stream is told what it lost
-        sock = listening_socket(args.host, args.port)
-    except OSError as exc:
-        print(f"hil serve: --port: cannot listen on {shown}:{args.port} ({exc.strerror})",
-              file=sys.stderr)
-        return 2
     # No per-message deflate: compressing every stream frame costs CPU the loop shares.
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port,
                                            log_config=None, access_log=False,
@@ -152,8 +154,12 @@ def main(argv=None) -> int:
     if args.demo:
         threading.Thread(target=_demo, args=(base, config.token, server), daemon=True,
                          name="hil-demo").start()
-    with sock:
-        server.run(sockets=[sock])
+    try:
+        with sock:
+            server.run(sockets=[sock])
+    except KeyboardInterrupt:  # uvicorn raises the Ctrl-C again once it has shut down
+        _say("stopped (SIGINT)")
+        return 128 + signal.SIGINT
     return 0
 
 
