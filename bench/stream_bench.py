@@ -40,7 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 from hil.loop.ring import RingReader  # noqa: E402
 from hil.loop.trace_file import load_trace  # noqa: E402
-from hil.service.frames import decode, listening_socket  # noqa: E402
+from hil.service.frames import listening_socket  # noqa: E402
+from hil.stream_format import decode  # noqa: E402
 from hil.tools import cyclictest  # noqa: E402
 
 SETUP = ROOT / "examples" / "joint-pd.toml"

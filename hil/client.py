@@ -4,6 +4,8 @@
     with Client("http://127.0.0.1:8000", data_dir="hil-data") as hil:
         hil.put_setup("examples/joint-pd.toml", name="joint-pd")
         run = hil.start("joint-pd", duration_s=2.0)
+        for item in hil.stream(run["id"], ["left.x", "left.y"], from_tick=0):
+            ...                                 # a SampleFrame, then the `end` message
         record = hil.wait(run["id"])            # the `hil run --json` record
         hil.download(run["id"], "trace.csv", "joint-pd.csv")
 
@@ -15,12 +17,16 @@ the project but that vocabulary.
 
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import urlencode, urlsplit
 
 import httpx
+from websockets.sync.client import connect
 
 from hil.errors import Busy, HilError, IllegalStateMove, NotFound, SetupInvalid
 from hil.outcome import RunState
+from hil.stream_format import SampleFrame, decode
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 ENDED = tuple(s.label for s in RunState if s.ended)
@@ -157,3 +163,27 @@ class Client:
                 for chunk in response.iter_bytes():
                     f.write(chunk)
         return dest
+
+    def stream(self, run_id: int, channels: list[str] | None = None, *, decimation: int = 1,
+               from_tick: int | None = None) -> Iterator[SampleFrame | dict]:
+        """The run's live stream (docs/stream.md): the `start` message (a dict), then a
+        SampleFrame per frame (`ticks`, `samples` [n, 1 + channels], `lost`), then the `end`
+        message; an `error` message raises SetupInvalid with its {field, reason} list. The
+        ticket it needs comes from POST /api/runs/{id}/stream-ticket with the token."""
+        query = {"decimation": decimation, "ticket": self._call(
+            "POST", f"/api/runs/{run_id}/stream-ticket")["ticket"]}
+        if channels:
+            query["channels"] = ",".join(channels)
+        if from_tick is not None:
+            query["from_tick"] = from_tick
+        url = urlsplit(str(self.http.base_url))
+        scheme = "wss" if url.scheme == "https" else "ws"
+        with connect(f"{scheme}://{url.netloc}/api/runs/{run_id}/stream?{urlencode(query)}",
+                     max_size=None) as ws:
+            for message in ws:
+                item = decode(message)
+                if isinstance(item, dict) and item.get("type") == "error":
+                    raise SetupInvalid([(e["field"], e["reason"]) for e in item["errors"]])
+                yield item
+                if isinstance(item, dict) and item.get("type") == "end":
+                    return

@@ -19,7 +19,8 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
 from hil.loop.trace_file import load_trace
-from hil.service.frames import SampleFrame, decode, listening_socket
+from hil.service.frames import listening_socket
+from hil.stream_format import SampleFrame, decode
 
 ROOT = Path(__file__).resolve().parent.parent
 SETUP = ROOT / "examples" / "joint-pd.toml"

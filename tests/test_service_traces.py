@@ -28,10 +28,12 @@ from starlette.testclient import TestClient, WebSocketDenialResponse
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from hil.client import Client
+from hil.errors import SetupInvalid
 from hil.loop.trace_file import load_trace
 from hil.service.app import ServiceConfig, create_app
-from hil.service.frames import decode
 from hil.service.security import VIEWER, digest
+from hil.stream_format import decode
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -117,6 +119,24 @@ def test_the_stream_equals_the_trace_file(run):
         np.testing.assert_array_equal(rows[:, 1 + i], trace[name], err_msg=name)
     assert end["state"] == "done" and end["lost"] == 0 and end["samples"] == len(trace)
     assert len(trace) == round(DURATION_S / 0.001)
+
+
+def test_the_clients_stream_replays_the_ended_run_as_its_trace(service, run):
+    """hil.client's stream (its ticket taken with the token) of the ended run, every 7th
+    tick: the trace's rows at those ticks; an unknown channel raises SetupInvalid."""
+    trace = run["trace"]
+    with Client(service.url, token=service.token) as hil:
+        items = list(hil.stream(run["id"], ["left.x", "right.tau2"], decimation=7,
+                                from_tick=0))
+        with pytest.raises(SetupInvalid) as refused:
+            list(hil.stream(run["id"], ["no.such"]))
+    assert items[0]["type"] == "start" and items[-1]["type"] == "end"
+    rows = np.concatenate([f.samples for f in items[1:-1]])
+    keep = trace["tick"].astype(np.int64) % 7 == 0
+    np.testing.assert_array_equal(rows[:, 0], trace["tick"][keep])
+    np.testing.assert_array_equal(rows[:, 1], trace["left.x"][keep])
+    np.testing.assert_array_equal(rows[:, 2], trace["right.tau2"][keep])
+    assert refused.value.errors[0].field == "channels"
 
 
 def test_a_ticket_is_used_up_and_a_foreign_origin_refused(service, run):

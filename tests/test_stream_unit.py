@@ -12,12 +12,13 @@ import pytest
 from fastapi import FastAPI
 from starlette.testclient import TestClient, WebSocketDenialResponse
 
+from hil import stream_format
 from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
 from hil.loop import trace_file
 from hil.loop.ring import RingReader, TraceRing
 from hil.loop.symbols import SymbolTable
-from hil.service import frames, stream
+from hil.service import stream
 from hil.service.frames import TicketStore, origin_allowed
 from hil.service.stream import StreamSource, Subscriber
 
@@ -104,7 +105,7 @@ def collect(ws):
             return (np.concatenate(rows) if rows else np.zeros((0, 0)), messages,
                     (msg["code"], msg.get("reason")))
         if msg.get("bytes") is not None:
-            f = frames.decode_frame(msg["bytes"])
+            f = stream_format.decode_frame(msg["bytes"])
             rows.append(f.samples)
         else:
             messages.append(json.loads(msg["text"]))
@@ -229,17 +230,17 @@ def test_origin_rule(origin, ok):
 
 def test_frame_round_trip_and_layout():
     samples = np.column_stack([np.arange(7, 10), np.random.default_rng(1).normal(size=(3, 2))])
-    blob = frames.encode_frame(samples, lost=42)
+    blob = stream_format.encode_frame(samples, lost=42)
     assert blob[:4] == b"HILS" and len(blob) == 32 + 3 * 3 * 8
     # the layout of docs/stream.md, read with the standard library's struct
     assert struct.unpack_from("<HHqIIQ", blob, 4) == (1, 1, 7, 3, 2, 42)
-    got = frames.decode_frame(blob)
+    got = stream_format.decode_frame(blob)
     np.testing.assert_array_equal(got.samples, samples)
     assert (got.first_tick, got.lost, list(got.ticks)) == (7, 42, [7, 8, 9])
     with pytest.raises(ValueError):
-        frames.decode_frame(b"XXXX" + blob[4:])
+        stream_format.decode_frame(b"XXXX" + blob[4:])
     with pytest.raises(ValueError):
-        frames.decode_frame(blob[:-8])
+        stream_format.decode_frame(blob[:-8])
 
 
 def test_bounded_queue_drops_oldest_and_counts_them():

@@ -37,13 +37,8 @@ from hil.errors import NotFound, TraceFormatError
 from hil.experiment.rundir import RunDirectory
 from hil.loop.ring import RingReader
 from hil.loop.trace_file import load_trace, read_header
-from hil.service.frames import (
-    TicketStore,
-    encode_frame,
-    encode_message,
-    origin_allowed,
-    parse_query,
-)
+from hil.service.frames import TicketStore, origin_allowed, parse_query
+from hil.stream_format import encode_frame, encode_message
 
 POLL_S = 0.01  # how often a broadcaster reads the ring (s): the stream's added latency
 QUEUE_S = 0.5  # a client's queue: samples of this many seconds of ticks, oldest dropped
