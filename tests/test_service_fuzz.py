@@ -1,7 +1,8 @@
 """schemathesis against the service's own OpenAPI document, bounded in examples and time,
 against a real `hil serve` process: once without a token (no 5xx, and nothing is created),
 once with one (no 5xx; `POST /api/runs` left out, the runs are tested in
-test_service_api.py). The e-stop paths have no routes yet."""
+test_service_api.py). The e-stop routes are left out of both (a latched e-stop refuses every
+start after it; test_service_estop.py tests them on their own)."""
 
 import subprocess
 import sys
@@ -28,8 +29,11 @@ def service(tmp_path_factory):
     assert not svc.kill()
 
 
+ESTOP = "^/api/estop"
+
+
 def test_without_a_token_no_5xx_and_nothing_created(service):
-    got = _fuzz(service)
+    got = _fuzz(service, "--exclude-path-regex", ESTOP)
     assert got.returncode == 0, got.stdout[-4000:]
     assert service.http.get("/api/setups").json() == []
     assert service.http.get("/api/runs").json()["runs"] == []
@@ -37,6 +41,7 @@ def test_without_a_token_no_5xx_and_nothing_created(service):
 
 def test_with_a_token_no_5xx(service):
     got = _fuzz(service, "--header", f"Authorization: Bearer {service.token}",
-                "--exclude-path-regex", "^/api/runs$")
+                "--exclude-path-regex", f"^/api/runs$|{ESTOP}")
     assert got.returncode == 0, got.stdout[-4000:]
-    assert service.http.get("/api/health").json()["status"] == "ok"
+    health = service.http.get("/api/health").json()
+    assert health["status"] == "ok" and not health["estop_latched"]
