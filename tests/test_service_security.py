@@ -106,3 +106,32 @@ def test_a_websocket_from_a_foreign_origin_is_refused(tmp_path):
     with pytest.raises(WebSocketDisconnect), client.websocket_connect(
             "/ws", headers={"origin": "http://evil.example"}) as ws:
         ws.receive_text()
+
+
+def test_the_error_tree_and_a_loop_that_does_not_answer_map_to_json():
+    """hil.service.errors on a bare app: each kind of the tree at its status with its body,
+    a TimeoutError (the loop's reply missing) 504 with its words, never a 500."""
+    from fastapi import FastAPI
+
+    from hil.errors import Busy, IllegalStateMove, NotFound, SetupInvalid
+    from hil.service import errors
+
+    app = FastAPI()
+    errors.install(app)
+    raised = {"invalid": SetupInvalid([("seed", "must be >= 0")]), "missing": NotFound("no x"),
+              "busy": Busy("held", {"pid": 7}), "move": IllegalStateMove("done", "stop", ()),
+              "timeout": TimeoutError("no reply to params within 5.0 s (state running)")}
+    def route(exc):
+        def raise_it():
+            raise exc
+        return raise_it
+
+    for name, exc in raised.items():
+        app.add_api_route(f"/{name}", route(exc))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        got = {name: client.get(f"/{name}") for name in raised}
+    assert {n: r.status_code for n, r in got.items()} == {
+        "invalid": 422, "missing": 404, "busy": 409, "move": 409, "timeout": 504}
+    assert got["invalid"].json()["errors"] == [{"field": "seed", "reason": "must be >= 0"}]
+    assert got["busy"].json()["holder"] == {"pid": 7}
+    assert got["timeout"].json()["detail"].startswith("no reply to params")

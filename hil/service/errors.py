@@ -1,7 +1,8 @@
 """The project's error tree (hil.errors) as JSON responses, mapped once here: SetupInvalid 422
 with the `errors` list of {field, reason} that `hil run --json` prints, NotFound 404, Busy 409
 with the holder, IllegalStateMove 409 with the state and the allowed moves, any other
-HilError 400. FastAPI's own refusals of a request (a body or a query that does not fit the
+HilError 400; a TimeoutError (the loop did not answer a command in time) 504 with its words.
+FastAPI's own refusals of a request (a body or a query that does not fit the
 route's model) become a SetupInvalid in the same words."""
 
 from fastapi import FastAPI, Request
@@ -46,6 +47,11 @@ def install(app: FastAPI):
         return JSONResponse({"error": type(exc).__name__, "detail": exc.detail},
                             status_code=exc.status_code, headers=exc.headers)
 
+    async def no_answer(_request: Request, exc: TimeoutError):
+        return JSONResponse({"error": "Timeout", "detail": str(exc) or "no answer in time"},
+                            status_code=504)
+
     app.add_exception_handler(HilError, hil_error)
+    app.add_exception_handler(TimeoutError, no_answer)
     app.add_exception_handler(RequestValidationError, invalid_request)
     app.add_exception_handler(HTTPException, http_error)
