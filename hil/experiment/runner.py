@@ -22,7 +22,6 @@ import contextlib
 import json
 import math
 import os
-import re
 import shutil
 import signal
 import sys
@@ -32,6 +31,7 @@ from pathlib import Path
 from drivers.connect import check_links, rig_from_connection
 from drivers.errors import RigDescriptionError
 from hil.errors import Busy, FieldError, SetupInvalid
+from hil.experiment.arguments import FieldArgumentParser, UsageRefused
 from hil.experiment.child import build_parts
 from hil.experiment.rundir import MARKER, RunDirectory, is_run_directory
 from hil.experiment.session import RunSession, checked_faults, sim_args_for
@@ -55,15 +55,6 @@ class _Signalled(Exception):
 
 def _end_on_signal(signum, _frame):
     raise _Signalled(signum)
-
-
-class _UsageError(Exception):
-    """argparse's refusal of the command line, to be reported like every other one."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise _UsageError(message)
 
 
 @contextlib.contextmanager
@@ -363,7 +354,7 @@ def _cli_field(e: FieldError) -> FieldError:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hil run", description=__doc__.splitlines()[0],
+    p = FieldArgumentParser(prog="hil run", description=__doc__.splitlines()[0],
                 epilog="exit codes: 0 done and passed, 1 done and failed expectations, 2 "
                        "invalid input or refused, 3 stopped by a request (not a signal), 4 "
                        "faulted, 128 + n stopped by signal n (130 SIGINT, 143 SIGTERM, 129 "
@@ -407,10 +398,8 @@ def main(argv=None) -> int:
     previous = {s: signal.signal(s, _end_on_signal) for s in STOP_SIGNALS}
     try:
         return _run(parser().parse_args(argv))
-    except _UsageError as exc:  # "argument -x/--name: why" names its option
-        named = re.match(r"argument (\S+): (.*)", str(exc), re.S)
-        return _refuse(json_out, None, FieldError(named[1].split("/")[-1], named[2]) if named
-                       else FieldError("arguments", str(exc)))
+    except UsageRefused as exc:
+        return _refuse(json_out, None, exc.error)
     except _Signalled as exc:
         _log(f"{exc} before the run started: nothing ran")
         _emit(json_out, {"state": "stopped", "status": "stopped", "stopped_by": str(exc),

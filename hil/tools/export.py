@@ -9,21 +9,14 @@ import sys
 from pathlib import Path
 
 from hil.errors import FieldError, SetupInvalid
+from hil.experiment.arguments import FieldArgumentParser, UsageRefused
 from hil.experiment.export import FORMATS, default_path, export
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise _UsageError(message)
-
-
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hil export", description=__doc__.splitlines()[0].split(": ", 1)[-1],
-                epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
+    p = FieldArgumentParser(
+        prog="hil export", description=__doc__.splitlines()[0].split(": ", 1)[-1],
+        epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (`hil run --out`)")
     p.add_argument("--format", required=True, choices=list(FORMATS),
                    help="txt (TRACE30-style text), csv, mat (MATLAB v5), h5 (HDF5), mcap, mf4 "
@@ -49,10 +42,8 @@ def _refuse(e: FieldError) -> int:
 def main(argv=None) -> int:
     try:
         args = parser().parse_args(sys.argv[1:] if argv is None else argv)
-    except _UsageError as exc:  # "argument --name: why" names its option
-        option, _, why = str(exc).removeprefix("argument ").partition(": ")
-        return _refuse(FieldError(option.split("/")[-1], why) if why
-                       else FieldError("arguments", str(exc)))
+    except UsageRefused as exc:
+        return _refuse(exc.error)
     channels = None if args.channels is None else [
         c for arg in args.channels for c in arg.split(",") if c]
     out = args.output if args.output is not None else default_path(args.run_dir, args.format)

@@ -8,21 +8,14 @@ import sys
 from pathlib import Path
 
 from hil.errors import FieldError, SetupInvalid
+from hil.experiment.arguments import FieldArgumentParser, UsageRefused
 from hil.experiment.figure import FIGURE_FORMATS, save_figure
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise _UsageError(message)
-
-
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hil plot", description=__doc__.split("\n\n")[0].split(": ", 1)[-1],
-                epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
+    p = FieldArgumentParser(
+        prog="hil plot", description=__doc__.split("\n\n")[0].split(": ", 1)[-1],
+        epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (`hil run --out`)")
     p.add_argument("--format", choices=FIGURE_FORMATS, default="png",
                    help="png (640 x 480 pixels, the default) or svg")
@@ -40,10 +33,8 @@ def _refuse(e: FieldError) -> int:
 def main(argv=None) -> int:
     try:
         args = parser().parse_args(sys.argv[1:] if argv is None else argv)
-    except _UsageError as exc:  # "argument --name: why" names its option
-        option, _, why = str(exc).removeprefix("argument ").partition(": ")
-        return _refuse(FieldError(option.split("/")[-1], why) if why
-                       else FieldError("arguments", str(exc)))
+    except UsageRefused as exc:
+        return _refuse(exc.error)
     run = Path(args.run_dir).resolve()
     out = args.output if args.output is not None else run.with_name(f"{run.name}.{args.format}")
     if out.is_dir() or not out.absolute().parent.is_dir():

@@ -1,0 +1,26 @@
+"""Command lines whose refusals name their option, like every other refusal of the project:
+argparse's `argument -o/--output: why` becomes the field `--output` with the reason `why`
+(hil.errors.FieldError), which `hil run`, `hil export` and `hil plot` report in their own
+words (exit 2, one JSON line with `--json`)."""
+
+import argparse
+import re
+
+from hil.errors import FieldError
+
+
+class UsageRefused(Exception):
+    """argparse refused the command line: `error` names the option and the reason."""
+
+    def __init__(self, error: FieldError):
+        self.error = error
+        super().__init__(f"{error.field}: {error.reason}")
+
+
+class FieldArgumentParser(argparse.ArgumentParser):
+    """argparse, raising UsageRefused instead of printing its usage and exiting."""
+
+    def error(self, message):
+        named = re.match(r"argument (\S+): (.*)", message, re.S)
+        raise UsageRefused(FieldError(named[1].split("/")[-1], named[2]) if named
+                           else FieldError("arguments", message))
