@@ -2,6 +2,7 @@
 # The project's virtual environment: make .venv (once) and install the project into it, with
 # the extras named ("test" for the test tools). Both README commands use it, so a system
 # Python that refuses installs outside a virtual environment (PEP 668) is never touched.
+# It also installs the web console's uPlot into web/node_modules (npm ci, from the lock file).
 #   bash scripts/env.sh [EXTRA]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,3 +21,16 @@ fi
 target="."
 [ $# -gt 0 ] && target=".[$1]"
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$target"
+# The console's plotting library, pinned by web/package-lock.json (Debian ships npm apart
+# from node). Done again only when the lock file is newer than the installed copy.
+if ! command -v npm >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && apt-get install -y -qq npm >/dev/null
+fi
+if command -v npm >/dev/null; then
+    if [ ! -f web/node_modules/.package-lock.json ] \
+       || [ web/package-lock.json -nt web/node_modules/.package-lock.json ]; then
+        npm ci --prefix web --silent --no-audit --no-fund >/dev/null
+    fi
+else
+    echo "scripts/env.sh: npm is missing: the web console has no uPlot (install npm)" >&2
+fi
