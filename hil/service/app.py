@@ -20,6 +20,7 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 import hil
 from hil.loop import shm
 from hil.service import errors
+from hil.service.console import mount_console
 from hil.service.runs import Rig, RunManager, prune
 from hil.service.runs_api import router as runs_router
 from hil.service.security import BODY_LIMIT, Door, TokenBook, default_hosts, is_loopback
@@ -164,6 +165,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi
+    mount_console(app)
     app.add_middleware(Door, tokens=TokenBook(config.token, store), allowed_hosts=config.hosts,
                        loopback=is_loopback(config.host), body_limit=config.body_limit)
     return app

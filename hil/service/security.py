@@ -32,8 +32,8 @@ TOKEN_FILE = "token"
 ADMIN, OPERATOR, VIEWER = "admin", "operator", "viewer"
 ROLES = (OPERATOR, VIEWER)  # what `hil token` makes
 READS = ("GET", "HEAD")
-OPEN_PATHS = ("/api/health", "/docs", "/openapi.json")
-OPEN_PREFIXES = ("/docs/",)
+OPEN_PATHS = ("/api/health", "/docs", "/openapi.json", "/")  # "/": the console's page
+OPEN_PREFIXES = ("/docs/", "/console/", "/vendor/uplot/")
 ESTOP = "/api/estop"  # no token: a stop must never wait for one
 ESTOP_RESET = "/api/estop/reset"  # a token, like every other write
 
