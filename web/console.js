@@ -1,0 +1,356 @@
+// The console's page (web/README.md): run control, the e-stop (button and the Escape key,
+// the focus anywhere), the link to the service, live trace plots and the XY view, all fed by
+// the service's API (docs/service.md) and the run's stream (docs/stream.md). Every text a
+// user wrote (notes, names, fault details, the service's messages) goes in as textContent.
+
+import * as api from "./api.js";
+import { TracePlot } from "./plots.js";
+import { openStream } from "./stream.js";
+import { XY_CHANNELS, XYView } from "./xy.js";
+
+const $ = (id) => document.getElementById(id);
+export const ESTOP_KEY = "Escape";
+const POLL_MS = 200;
+const DEFAULT_PLOT = ["left.x", "left.y", "right.x", "right.y"];
+const ENDED = new Set(["done", "stopped", "faulted", "interrupted", "invalid"]);
+
+const hc = {
+  estopKey: ESTOP_KEY, linkUp: false, health: null, setup: null, symbols: [], ticked: new Set(),
+  plots: [], xy: new XYView($("xy")), run: null, paused: false,
+  stream: { state: "none", samples: 0, lost: 0, end: null, channels: [] },
+};
+window.hilConsole = hc;  // the page's state, for the lab's own scripts and the tests
+
+function show(text) {
+  $("message").textContent = text;
+}
+
+function text(id, value) {
+  $(id).textContent = value === null || value === undefined || value === "" ? "–" : String(value);
+}
+
+// -- the e-stop ---------------------------------------------------------------------------
+async function estop() {
+  if (!hc.linkUp) show("E-STOP: no connection to the service, trying anyway; use the rig's "
+                       + "hardware e-stop");
+  try {
+    // No token: a stop never waits for one (and a stale token would make the door refuse it).
+    await api.call("POST", "/api/estop", undefined, { auth: false, timeoutMs: 2000 });
+    show("E-STOP sent: zero torque, drives disabled; E-stop reset (with a token) to go on");
+  } catch (e) {
+    show(`E-STOP NOT CONFIRMED (${e.message}): use the rig's hardware e-stop`);
+  }
+}
+
+async function estopReset() {
+  try {
+    await api.post("/api/estop/reset");
+    show("e-stop reset");
+  } catch (e) {
+    show(`e-stop reset: ${e.message}`);
+  }
+}
+
+// -- the link to the service ------------------------------------------------------------
+function onHealth(up, health) {
+  hc.linkUp = up;
+  hc.health = health;
+  $("lost").hidden = up;
+  $("link").textContent = up ? "service: connected" : "service: NO CONNECTION";
+  $("link").className = up ? "link up" : "link down";
+  $("estop").title = up ? "E-stop: zero torque, drives disabled (key: Escape)"
+    : "no connection: this e-stop cannot reach the rig";
+  if (!up) return;
+  $("health").textContent = `rig ${health.rig} (${health.profile}), ${health.state}`;
+  if (health.run && (!hc.run || hc.run.id !== health.run)) attach(health.run);
+}
+
+// -- setups and symbols -----------------------------------------------------------------
+async function loadSetups() {
+  const select = $("setup");
+  let setups;
+  try {
+    setups = await api.get("/api/setups");
+  } catch (e) {
+    show(`setups: ${e.message}`);
+    return;
+  }
+  select.replaceChildren();
+  for (const s of setups) {
+    const option = document.createElement("option");
+    option.value = s.name;
+    option.textContent = s.setup_name ? `${s.name} (${s.setup_name})` : s.name;
+    select.append(option);
+  }
+  if (!setups.length) show("no setups stored yet: POST /api/setups (docs/service.md)");
+  else await chooseSetup(select.value);
+}
+
+async function chooseSetup(name) {
+  try {
+    const path = `/api/setups/${encodeURIComponent(name)}`;
+    const [stored, table] = await Promise.all([api.get(path), api.get(`${path}/symbols`)]);
+    hc.setup = stored.setup;
+    hc.symbols = table.symbols;
+  } catch (e) {
+    show(`setup ${name}: ${e.message}`);
+    return;
+  }
+  hc.xy.setSetup(hc.setup);
+  hc.xy.draw();
+  renderSymbols();
+  if (!hc.plots.length) {
+    const found = DEFAULT_PLOT.filter((n) => hc.symbols.some((s) => s.name === n));
+    if (found.length) addPlot(found);
+  }
+}
+
+function unitOf(name) {
+  const s = hc.symbols.find((x) => x.name === name);
+  return s ? s.unit : "";
+}
+
+function renderSymbols() {
+  const query = $("search").value.trim().toLowerCase();
+  const list = $("symbols");
+  list.replaceChildren();
+  for (const s of hc.symbols) {
+    if (query && !s.name.toLowerCase().includes(query)
+        && !(s.unit || "").toLowerCase().includes(query)) continue;
+    const item = document.createElement("li");
+    const label = document.createElement("label");
+    const box = document.createElement("input");
+    box.type = "checkbox";
+    box.value = s.name;
+    box.checked = hc.ticked.has(s.name);
+    box.addEventListener("change", () => {
+      if (box.checked) hc.ticked.add(s.name); else hc.ticked.delete(s.name);
+    });
+    const unit = document.createElement("span");
+    unit.className = "unit";
+    unit.textContent = s.unit ? ` ${s.unit}` : "";
+    label.title = s.description || "";
+    label.append(box, document.createTextNode(` ${s.name}`), unit);
+    item.append(label);
+    list.append(item);
+  }
+}
+
+// -- plots and the stream ---------------------------------------------------------------
+function addPlot(names) {
+  if (!names.length) {
+    show("tick one or more symbols first");
+    return;
+  }
+  const plot = new TracePlot($("plots"), names.map((n) => ({ name: n, unit: unitOf(n) })),
+                             removePlot);
+  hc.plots.push(plot);
+  if (hc.run) restartStream();
+}
+
+function removePlot(plot) {
+  hc.plots = hc.plots.filter((p) => p !== plot);
+  plot.destroy();
+  if (hc.run) restartStream();
+}
+
+let socket = null;
+let generation = 0;
+
+function closeStream() {
+  generation += 1;
+  if (socket) {
+    socket.onclose = null;
+    socket.onmessage = null;
+    socket.close();
+    socket = null;
+  }
+}
+
+// (Re)opens the run's stream for every plot's channels and the XY view's, from the run's
+// first tick: the plots and the XY view are refilled from the replay, then go on live.
+async function restartStream() {
+  closeStream();
+  const mine = generation;
+  const run = hc.run;
+  const known = new Set(hc.symbols.map((s) => s.name));
+  const names = [...new Set([...hc.plots.flatMap((p) => p.channels.map((c) => c.name)),
+                             ...XY_CHANNELS.filter((n) => known.has(n))])];
+  hc.plots.forEach((p) => p.clear());
+  hc.xy.clear();
+  hc.stream = { state: "opening", samples: 0, lost: 0, end: null, channels: names };
+  if (!run || !names.length) return;
+  const decimation = Math.max(1, Math.round(Number($("decimation").value) || 1));
+  let index = null;
+  let period = hc.setup ? hc.setup.period_s : 0.001;
+  const handlers = {
+    start(msg) {
+      period = msg.period_s || period;
+      const order = msg.channels.map((c) => c.name);
+      index = (name) => order.indexOf(name);
+      hc.stream.state = "live";
+    },
+    frame(f) {
+      if (!index) return;
+      const width = 1 + f.c;
+      const column = (name) => {
+        const j = 1 + index(name);
+        const out = new Array(f.n);
+        for (let i = 0; i < f.n; i++) out[i] = f.rows[i * width + j];
+        return out;
+      };
+      const t = new Array(f.n);
+      for (let i = 0; i < f.n; i++) t[i] = f.rows[i * width] * period;
+      for (const plot of hc.plots) plot.append(t, plot.channels.map((c) => column(c.name)));
+      if (index("left.x") >= 0) hc.xy.append("left", column("left.x"), column("left.y"));
+      if (index("right.x") >= 0) hc.xy.append("right", column("right.x"), column("right.y"));
+      hc.stream.samples += f.n;
+      hc.stream.lost = f.lost;
+    },
+    end(msg) {
+      hc.stream.end = msg;
+      hc.stream.lost = msg.lost;
+      hc.stream.state = `ended (${msg.state})`;
+    },
+    error(reason) {
+      show(`stream: ${reason}`);
+    },
+    closed(event) {
+      if (mine !== generation) return;
+      socket = null;
+      if (!hc.stream.end) {
+        hc.stream.state = event.reason ? `closed: ${event.reason}` : "closed";
+      }
+    },
+  };
+  try {
+    const ws = await openStream(run.id, names, { decimation, fromTick: 0 }, handlers);
+    if (mine !== generation) ws.close();
+    else socket = ws;
+  } catch (e) {
+    if (mine === generation) {
+      hc.stream.state = "failed";
+      show(`stream: ${e.message}`);
+    }
+  }
+}
+
+function frame() {
+  if (!hc.paused) {
+    const windowS = Number($("window").value) || 0;
+    hc.plots.forEach((p) => p.draw(windowS));
+    hc.xy.draw();
+  }
+  text("stream-state", hc.stream.state);
+  text("samples", hc.stream.samples);
+  text("lost-samples", hc.stream.lost);
+  $("lost-samples").style.color = hc.stream.lost ? "#c00" : "";
+  requestAnimationFrame(frame);
+}
+
+// -- the run ----------------------------------------------------------------------------
+function attach(id) {
+  hc.run = { id, state: "idle" };
+  text("run-id", id);
+  restartStream();
+  pollRun();
+}
+
+let polling = false;
+
+async function pollRun() {
+  const run = hc.run;
+  if (!run || polling || ENDED.has(run.state)) return;
+  polling = true;
+  try {
+    const row = await api.get(`/api/runs/${run.id}`);
+    if (hc.run !== run) return;
+    Object.assign(run, row);
+    text("run-state", row.state);
+    const record = row.record || {};
+    text("run-tick", row.tick ?? record.ticks);
+    text("run-overruns", row.overruns ?? record.overruns);
+    text("run-late", row.late_ticks ?? record.late_ticks);
+    text("run-lateness", row.lateness_us === undefined ? null : row.lateness_us.toFixed(0));
+    text("run-fault", row.fault ? `${row.fault} ${row.fault_detail || ""}` : null);
+    $("notes-shown").textContent = row.notes || "";
+  } catch (e) {
+    if (hc.linkUp) show(`run ${run.id}: ${e.message}`);
+  } finally {
+    polling = false;
+  }
+}
+
+async function start() {
+  const body = { setup: $("setup").value };
+  const duration = Number($("duration").value);
+  if ($("duration").value !== "" && duration > 0) body.duration_s = duration;
+  try {
+    const run = await api.post("/api/runs", body);
+    show(`run ${run.id} started`);
+    attach(run.id);
+  } catch (e) {
+    show(`start: ${e.message}`);
+  }
+}
+
+async function move(op) {
+  if (!hc.run) {
+    show("no run to " + op);
+    return;
+  }
+  try {
+    await api.post(`/api/runs/${hc.run.id}/${op}`);
+    show(`${op}: done`);
+  } catch (e) {
+    show(`${op}: ${e.message}`);
+  }
+}
+
+async function saveNotes() {
+  if (!hc.run) {
+    show("no run to note");
+    return;
+  }
+  try {
+    const row = await api.put(`/api/runs/${hc.run.id}/notes`, { notes: $("notes").value });
+    $("notes-shown").textContent = row.notes;
+    show("notes saved");
+  } catch (e) {
+    show(`notes: ${e.message}`);
+  }
+}
+
+// -- wiring -------------------------------------------------------------------------------
+// Capture phase on window: the key reaches this before any field, the focus anywhere.
+window.addEventListener("keydown", (event) => {
+  if (event.key === ESTOP_KEY) {
+    event.preventDefault();
+    if (!event.repeat) estop();
+  }
+}, { capture: true });
+$("estop").addEventListener("click", estop);
+$("estop-reset").addEventListener("click", estopReset);
+$("token").value = api.token();
+$("token").addEventListener("input", () => api.setToken($("token").value.trim()));
+$("setup").addEventListener("change", () => chooseSetup($("setup").value));
+$("search").addEventListener("input", renderSymbols);
+$("add-plot").addEventListener("click", () => addPlot([...hc.ticked]));
+$("decimation").addEventListener("change", () => { if (hc.run) restartStream(); });
+$("pause").addEventListener("click", () => {
+  hc.paused = !hc.paused;
+  $("pause").setAttribute("aria-pressed", String(hc.paused));
+  $("pause").textContent = hc.paused ? "Resume view" : "Pause view";
+  hc.plots.forEach((p) => { p.dirty = true; });
+});
+$("start").addEventListener("click", start);
+for (const op of ["hold", "resume", "stop"]) $(op).addEventListener("click", () => move(op));
+$("save-notes").addEventListener("click", saveNotes);
+window.addEventListener("resize", () => {
+  hc.plots.forEach((p) => p.resize($("plots").clientWidth));
+});
+
+api.watchHealth(onHealth);
+setInterval(pollRun, POLL_MS);
+requestAnimationFrame(frame);
+loadSetups();
