@@ -17,6 +17,7 @@ TIERS = {
     "test_cyclictest.py": "unit",
     "test_drivers.py": "unit",
     "test_export.py": "cli",
+    "test_console.py": "cli",
     "test_ekf.py": "unit",
     "test_filters.py": "unit",
     "test_identification.py": "unit",

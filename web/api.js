@@ -68,8 +68,9 @@ export function watchHealth(onChange) {
     if (busy) return;
     busy = true;
     try {
+      // no token: health is always open, and a wrong token would be refused there too
       const health = await call("GET", "/api/health", undefined,
-                                { timeoutMs: WATCH_TIMEOUT_MS });
+                                { timeoutMs: WATCH_TIMEOUT_MS, auth: false });
       onChange(true, health);
     } catch {
       onChange(false, null);

@@ -1,0 +1,211 @@
+"""The web console (web/) in Debian's headless Chromium, driven by Playwright, against a real
+`hil serve --rig lockstep` process (paced) on a loopback port: the page loads clean, a run
+started from the page streams into the plot (read from the plot's own data and compared with
+the run's trace file), stop and the e-stop key end the run, a note holding HTML stays text.
+`/docs` loads clean too (the service's own acceptance).
+
+Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from playwright.sync_api import sync_playwright
+from service_process import ROOT, Service
+
+from hil.loop.trace_file import load_trace
+
+CHROMIUM = Path("/usr/bin/chromium")
+SETUP = ROOT / "examples" / "three-part-straight-line.toml"
+TOML = {"content-type": "application/toml"}
+VIEWPORT = {"width": 1280, "height": 720}
+PAGE_WAIT_S = 30.0
+LIVE = ("idle", "configuring", "armed", "running", "held", "stopping")
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    svc = Service(tmp_path_factory.mktemp("console") / "data", "--rig", "lockstep")
+    got = svc.http.post("/api/setups", params={"name": "line"}, content=SETUP.read_bytes(),
+                        headers={**svc.auth, **TOML})
+    assert got.status_code == 201, got.text
+    yield svc
+    assert not svc.kill(), "children of hil serve outlived it"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    assert CHROMIUM.is_file(), "no /usr/bin/chromium: apt-get install chromium (tests/run.sh)"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser, service, tmp_path):
+    """A fresh tab (its own sessionStorage) at 1280 x 720; the test fails on any error the
+    browser's console showed. A screenshot of the end goes to the test's folder."""
+    context = browser.new_context(viewport=VIEWPORT)
+    tab = context.new_page()
+    errors = []
+    tab.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    tab.on("pageerror", lambda e: errors.append(f"uncaught: {e}"))
+    yield tab
+    tab.screenshot(path=str(tmp_path / "end.png"))
+    context.close()
+    active = service.http.get("/api/health").json()["run"]
+    if active is not None:  # leave the rig free for the next test
+        service.http.post(f"/api/runs/{active}/stop", headers=service.auth)
+        service.wait_run(active, ("done", "stopped", "faulted", "interrupted", "invalid"))
+    assert not errors, f"browser console errors: {errors}"
+
+
+def wait_js(tab, expression: str, timeout_s: float = PAGE_WAIT_S):
+    """Poll `expression` in the page until it is truthy; its value. (Playwright's own
+    wait_for_function evaluates strings, which the page's CSP forbids.)"""
+    end = time.monotonic() + timeout_s
+    while True:
+        value = tab.evaluate(expression)
+        if value:
+            return value
+        assert time.monotonic() < end, f"still false after {timeout_s} s: {expression}"
+        time.sleep(0.05)
+
+
+def routes(service) -> set[str]:
+    return set(service.http.get("/openapi.json").json()["paths"])
+
+
+@pytest.fixture
+def streaming(service):
+    """The page streams every run it starts; without the stream-ticket route in this tree
+    the test cannot pass."""
+    if not any(re.fullmatch(r"/api/runs/\{[^}]+\}/stream-ticket", r) for r in routes(service)):
+        pytest.xfail("POST /api/runs/{id}/stream-ticket is not wired into hil/service/app.py "
+                     "in this tree")
+
+
+def open_console(tab, service, token: bool = True):
+    response = tab.goto(service.url + "/")
+    assert response.status == 200
+    if token:
+        tab.fill("#token", service.token)
+    wait_js(tab, "window.hilConsole && window.hilConsole.linkUp "
+                 "&& window.hilConsole.plots.length > 0")
+    return response
+
+
+def start_from_page(tab, service, duration_s: float) -> int:
+    tab.fill("#duration", str(duration_s))
+    tab.click("#start")
+    run_id = wait_js(tab, "window.hilConsole.run && window.hilConsole.run.id")
+    assert service.http.get(f"/api/runs/{run_id}").json()["state"] in LIVE
+    return run_id
+
+
+def test_page_loads_clean_with_its_csp(page, service):
+    response = open_console(page, service, token=False)
+    assert "default-src 'self'" in response.headers["content-security-policy"]
+    # the symbol table of the stored setup came from the service, the default plot holds the
+    # end-effectors' coordinates, and the e-stop's key is the documented one
+    names = page.evaluate("window.hilConsole.symbols.map((s) => s.name)")
+    assert "left.x" in names and "right.y" in names
+    assert page.evaluate("window.hilConsole.plots[0].channels.map((c) => c.name)") == [
+        "left.x", "left.y", "right.x", "right.y"]
+    assert page.evaluate("window.hilConsole.estopKey") == "Escape"
+    assert page.locator("#link").text_content() == "service: connected"
+    assert page.locator("#estop").is_visible()
+    # the token stays out of the URL and in the tab's sessionStorage
+    page.fill("#token", "abc-secret")
+    assert "abc-secret" not in page.url
+    assert page.evaluate("sessionStorage.getItem('hil.token')") == "abc-secret"
+    page.fill("#search", "rad/s")
+    shown = page.locator("#symbols li").all_text_contents()
+    assert shown and all("rad/s" in s for s in shown)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "the swagger-ui-bundle package (1.1.0) carries Swagger UI 3.20.3, which renders OpenAPI "
+    "3.0 only; FastAPI's document is 3.1.0, so /docs shows 'Unable to render this "
+    "definition' (no console error, no operations)"))
+def test_docs_load_clean(page, service):
+    page.goto(service.url + "/docs")
+    page.wait_for_selector(".swagger-ui .opblock", timeout=PAGE_WAIT_S * 1000)
+    assert page.locator(".swagger-ui .opblock").count() > 10
+
+
+def test_live_points_arrive_in_the_plot(page, service, streaming):
+    open_console(page, service)
+    run_id = start_from_page(page, service, 4.0)
+    # points arrive while the run still goes
+    wait_js(page, "window.hilConsole.plots[0].data[0].length > 20")
+    assert service.http.get(f"/api/runs/{run_id}").json()["state"] in LIVE
+    wait_js(page, "window.hilConsole.stream.end", timeout_s=60)
+    data = np.array(page.evaluate("window.hilConsole.plots[0].data"))
+    stream = page.evaluate("window.hilConsole.stream")
+    decimation = int(page.input_value("#decimation"))
+    run = service.wait_run(run_id, ("done",))
+    trace = load_trace(str(Path(run["run_dir"]) / "trace.htr"))
+    wanted = trace.ticks % decimation == 0
+    # the plot starts at the run's start and holds every decimated tick of the trace, with
+    # the trace's values, unless the page was told it lost some
+    assert stream["lost"] == 0 and stream["end"]["state"] == "done"
+    assert len(data[0]) == int(wanted.sum()) == stream["samples"]
+    np.testing.assert_allclose(data[0], trace["t"][wanted], rtol=0, atol=1e-12)
+    for row, name in zip(data[1:], ("left.x", "left.y", "right.x", "right.y"), strict=True):
+        np.testing.assert_array_equal(row, trace[name][wanted])
+    # the XY view drew the same points as the trace's end-effector coordinates
+    paths = page.evaluate("window.hilConsole.xy.paths")
+    for arm in ("left", "right"):
+        for axis in ("x", "y"):
+            np.testing.assert_array_equal(paths[arm][axis], trace[f"{arm}.{axis}"][wanted])
+
+
+def test_stop_from_the_page(page, service, streaming):
+    open_console(page, service)
+    run_id = start_from_page(page, service, 60.0)
+    wait_js(page, "window.hilConsole.run.state === 'running' "
+                  "&& window.hilConsole.run.tick > 1500", timeout_s=90)
+    # a page opened mid-run attaches to it and draws it from its start (the replay)
+    page.reload()
+    wait_js(page, "window.hilConsole && window.hilConsole.run && window.hilConsole.plots.length "
+                  "&& window.hilConsole.plots[0].data[0].length > 100")
+    assert page.evaluate("window.hilConsole.run.id") == run_id
+    assert page.evaluate("window.hilConsole.plots[0].data[0][0]") == 0.0
+    page.click("#stop")
+    run = service.wait_run(run_id, ("done", "stopped", "faulted"))
+    assert run["state"] == "stopped"
+    assert run["record"]["stopped_by"] == "admin"
+    wait_js(page, "document.getElementById('run-state').textContent === 'stopped'")
+
+
+def test_estop_key_with_the_focus_in_a_text_field(page, service, streaming):
+    if "/api/estop" not in routes(service):
+        pytest.xfail("POST /api/estop is not in this tree yet (another helper's route)")
+    open_console(page, service)
+    run_id = start_from_page(page, service, 60.0)
+    wait_js(page, "window.hilConsole.run.state === 'running'", timeout_s=90)
+    page.focus("#notes")
+    page.keyboard.type("a note, then")
+    page.keyboard.press("Escape")
+    run = service.wait_run(run_id, ("done", "stopped", "faulted"))
+    assert run["state"] == "faulted" and run["fault"] == "estop_request"
+    reset = service.http.post("/api/estop/reset", headers=service.auth)
+    assert reset.status_code == 200, reset.text
+
+
+def test_a_note_holding_html_stays_text(page, service, streaming):
+    note = '<img src=x onerror="window.pwned = 1"> <b>bold?</b>'
+    open_console(page, service)
+    run_id = start_from_page(page, service, 1.0)
+    page.fill("#notes", note)
+    page.click("#save-notes")
+    wait_js(page, "document.getElementById('notes-shown').textContent.length > 0")
+    shown = page.locator("#notes-shown")
+    assert shown.text_content() == note
+    assert shown.locator("img, b").count() == 0
+    assert page.evaluate("window.pwned === undefined")
+    assert service.http.get(f"/api/runs/{run_id}").json()["notes"] == note
