@@ -209,3 +209,26 @@ def test_a_note_holding_html_stays_text(page, service, streaming):
     assert shown.locator("img, b").count() == 0
     assert page.evaluate("window.pwned === undefined")
     assert service.http.get(f"/api/runs/{run_id}").json()["notes"] == note
+
+
+def test_a_lost_service_is_shown_within_a_second(browser, tmp_path):
+    """Its own service, killed under the page: the page says within 1 s that the link is
+    gone and that its e-stop cannot reach the rig."""
+    svc = Service(tmp_path / "data", "--rig", "lockstep")
+    context = browser.new_context(viewport=VIEWPORT)
+    try:
+        tab = context.new_page()
+        tab.goto(svc.url + "/")
+        wait_js(tab, "window.hilConsole && window.hilConsole.linkUp")
+        assert tab.locator("#lost").is_hidden()
+        svc.proc.kill()
+        svc.proc.wait()
+        gone = time.monotonic()
+        wait_js(tab, "!document.getElementById('lost').hidden", timeout_s=5)
+        assert time.monotonic() - gone < 1.0
+        assert "E-STOP cannot reach the rig" in tab.locator("#lost").text_content()
+        assert tab.locator("#link").text_content() == "service: NO CONNECTION"
+        tab.screenshot(path=str(tmp_path / "lost.png"))
+    finally:
+        context.close()
+        assert not svc.kill(), "children of hil serve outlived it"
