@@ -127,6 +127,23 @@ def test_page_loads_clean_with_its_csp(page, service):
     assert shown and all("rad/s" in s for s in shown)
 
 
+def test_keyboard_reaches_every_control_and_both_sizes_render(page, service, tmp_path):
+    open_console(page, service, token=False)
+    controls = page.evaluate("""() => [...document.querySelectorAll(
+        'button, input, select')].map((e) => e.id || e.value)""")
+    reached = []
+    for _ in range(len(controls) + 5):
+        page.keyboard.press("Tab")
+        reached.append(page.evaluate("document.activeElement.id || document.activeElement.value"))
+    assert set(controls) <= set(reached), sorted(set(controls) - set(reached))
+    assert reached[0] == "estop"  # the first stop of the tab order
+    for width, height in ((1280, 720), (1920, 1080)):
+        page.set_viewport_size({"width": width, "height": height})
+        box = page.locator("#estop").bounding_box()
+        assert box and box["y"] + box["height"] <= height
+        page.screenshot(path=str(tmp_path / f"console-{width}x{height}.png"))
+
+
 @pytest.mark.xfail(strict=True, reason=(
     "the swagger-ui-bundle package (1.1.0) carries Swagger UI 3.20.3, which renders OpenAPI "
     "3.0 only; FastAPI's document is 3.1.0, so /docs shows 'Unable to render this "
@@ -162,6 +179,25 @@ def test_live_points_arrive_in_the_plot(page, service, streaming):
     for arm in ("left", "right"):
         for axis in ("x", "y"):
             np.testing.assert_array_equal(paths[arm][axis], trace[f"{arm}.{axis}"][wanted])
+
+
+def test_a_gain_changed_from_the_page_shows_in_the_trace(page, service, streaming):
+    open_console(page, service)
+    page.fill("#search", "ctrl.K_")
+    page.check("#symbols input[value='ctrl.K_xx']")
+    page.click("#add-plot")
+    run_id = start_from_page(page, service, 60.0)
+    wait_js(page, "window.hilConsole.plots.length === 2 "
+                  "&& window.hilConsole.plots[1].data[0].length > 10")
+    before = page.evaluate("window.hilConsole.plots[1].data[1].slice(-1)[0]")
+    setup_k = service.http.get("/api/setups/line").json()["setup"]["controller"]["K"]
+    assert before == pytest.approx(setup_k if np.isscalar(setup_k) else setup_k[0][0])
+    page.select_option("#param", "ctrl.K_xx")
+    page.fill("#param-value", "900")
+    page.click("#apply")
+    wait_js(page, "window.hilConsole.plots[1].data[1].slice(-1)[0] === 900")
+    log = service.http.get(f"/api/runs/{run_id}").json()["param_log"]
+    assert any(entry.get("values", {}).get("ctrl.K_xx") == 900 for entry in log), log
 
 
 def test_stop_from_the_page(page, service, streaming):

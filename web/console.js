@@ -99,6 +99,14 @@ async function chooseSetup(name) {
   hc.xy.setSetup(hc.setup);
   hc.xy.draw();
   renderSymbols();
+  const params = $("param");
+  params.replaceChildren();
+  for (const s of hc.symbols.filter((x) => x.writable)) {
+    const option = document.createElement("option");
+    option.value = s.name;
+    option.textContent = s.unit ? `${s.name} (${s.unit})` : s.name;
+    params.append(option);
+  }
   if (!hc.plots.length) {
     const found = DEFAULT_PLOT.filter((n) => hc.symbols.some((s) => s.name === n));
     if (found.length) addPlot(found);
@@ -307,6 +315,23 @@ async function move(op) {
   }
 }
 
+// One parameter of the running loop, changed at the next tick (POST /api/runs/{id}/params);
+// the loop's refusal is shown as its reason.
+async function applyParam() {
+  const name = $("param").value;
+  const value = Number($("param-value").value);
+  if (!hc.run || !name || $("param-value").value === "" || !Number.isFinite(value)) {
+    show("a running run, a parameter and a number first");
+    return;
+  }
+  try {
+    const reply = await api.post(`/api/runs/${hc.run.id}/params`, { values: { [name]: value } });
+    show(`${name} = ${value} at tick ${reply.at_tick}`);
+  } catch (e) {
+    show(`${name}: ${e.message}`);
+  }
+}
+
 async function saveNotes() {
   if (!hc.run) {
     show("no run to note");
@@ -346,6 +371,7 @@ $("pause").addEventListener("click", () => {
 $("start").addEventListener("click", start);
 for (const op of ["hold", "resume", "stop"]) $(op).addEventListener("click", () => move(op));
 $("save-notes").addEventListener("click", saveNotes);
+$("apply").addEventListener("click", applyParam);
 window.addEventListener("resize", () => {
   hc.plots.forEach((p) => p.resize($("plots").clientWidth));
 });
