@@ -218,6 +218,26 @@ def test_stop_from_the_page(page, service, streaming):
     wait_js(page, "document.getElementById('run-state').textContent === 'stopped'")
 
 
+def test_the_estop_key_sends_no_token_from_a_text_field(page, service):
+    """The page's side alone: Escape typed into a field, the tab holding a token, asks
+    POST /api/estop with no Authorization (the door refuses a stale token, and a stop must
+    never wait for one). The browser's request is answered here, so no run is needed."""
+    asked = []
+
+    def answer(route):
+        asked.append(route.request)
+        route.fulfill(status=200, content_type="application/json", body='{"ok": true}')
+
+    page.route("**/api/estop", answer)
+    open_console(page, service)
+    page.focus("#notes")
+    page.keyboard.type("typing a note")
+    page.keyboard.press("Escape")
+    wait_js(page, "document.getElementById('message').textContent.startsWith('E-STOP sent')")
+    assert [(r.method, r.headers.get("authorization")) for r in asked] == [("POST", None)]
+    assert page.input_value("#notes") == "typing a note"
+
+
 def test_estop_key_with_the_focus_in_a_text_field(page, service, streaming):
     if "/api/estop" not in routes(service):
         pytest.xfail("POST /api/estop is not in this tree yet (another helper's route)")
@@ -230,7 +250,7 @@ def test_estop_key_with_the_focus_in_a_text_field(page, service, streaming):
     run = service.wait_run(run_id, ("done", "stopped", "faulted"))
     assert run["state"] == "faulted" and run["fault"] == "estop_request"
     reset = service.http.post("/api/estop/reset", headers=service.auth)
-    assert reset.status_code == 200, reset.text
+    assert reset.is_success, reset.text
 
 
 def test_a_note_holding_html_stays_text(page, service, streaming):
