@@ -119,9 +119,9 @@ def test_page_loads_clean_with_its_csp(page, service):
     assert page.locator("#link").text_content() == "service: connected"
     assert page.locator("#estop").is_visible()
     # the token stays out of the URL and in the tab's sessionStorage
-    page.fill("#token", "abc-secret")
-    assert "abc-secret" not in page.url
-    assert page.evaluate("sessionStorage.getItem('hil.token')") == "abc-secret"
+    page.fill("#token", service.token)
+    assert service.token not in page.url
+    assert page.evaluate("sessionStorage.getItem('hil.token')") == service.token
     page.fill("#search", "rad/s")
     shown = page.locator("#symbols li").all_text_contents()
     assert shown and all("rad/s" in s for s in shown)
@@ -265,6 +265,10 @@ def test_a_note_holding_html_stays_text(page, service, streaming):
     assert shown.locator("img, b").count() == 0
     assert page.evaluate("window.pwned === undefined")
     assert service.http.get(f"/api/runs/{run_id}").json()["notes"] == note
+    # the history shows it as text too
+    cell = page.locator("#runs tr", has_text=f"{note}").first.locator("td.notes")
+    assert cell.text_content() == note
+    assert page.locator("#runs img, #runs b").count() == 0
 
 
 def test_a_lost_service_is_shown_within_a_second(browser, tmp_path):

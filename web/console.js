@@ -273,7 +273,9 @@ async function pollRun() {
   try {
     const row = await api.get(`/api/runs/${run.id}`);
     if (hc.run !== run) return;
+    const ended = !ENDED.has(run.state) && ENDED.has(row.state);
     Object.assign(run, row);
+    if (ended) loadRuns();
     text("run-state", row.state);
     const record = row.record || {};
     text("run-tick", row.tick ?? record.ticks);
@@ -297,6 +299,7 @@ async function start() {
     const run = await api.post("/api/runs", body);
     show(`run ${run.id} started`);
     attach(run.id);
+    loadRuns();
   } catch (e) {
     show(`start: ${e.message}`);
   }
@@ -341,9 +344,35 @@ async function saveNotes() {
     const row = await api.put(`/api/runs/${hc.run.id}/notes`, { notes: $("notes").value });
     $("notes-shown").textContent = row.notes;
     show("notes saved");
+    loadRuns();
   } catch (e) {
     show(`notes: ${e.message}`);
   }
+}
+
+// The history, newest first (GET /api/runs): every cell is text, the notes included.
+async function loadRuns() {
+  let page;
+  try {
+    page = await api.get("/api/runs?limit=50");
+  } catch (e) {
+    show(`runs: ${e.message}`);
+    return;
+  }
+  const rows = page.runs.map((run) => {
+    const tr = document.createElement("tr");
+    const cells = [run.id, run.setup_name, run.state, (run.created_utc || "").slice(0, 19),
+                   run.fault ? `${run.fault} ${run.fault_detail || ""}` : "", run.started_by,
+                   run.notes];
+    cells.forEach((value, i) => {
+      const td = document.createElement("td");
+      td.textContent = value === null || value === undefined ? "" : String(value);
+      if (i === cells.length - 1) td.className = "notes";
+      tr.append(td);
+    });
+    return tr;
+  });
+  $("runs").replaceChildren(...rows);
 }
 
 // -- wiring -------------------------------------------------------------------------------
@@ -358,6 +387,9 @@ $("estop").addEventListener("click", estop);
 $("estop-reset").addEventListener("click", estopReset);
 $("token").value = api.token();
 $("token").addEventListener("input", () => api.setToken($("token").value.trim()));
+// bound beyond loopback, reads need the token too: read again once one is given
+$("token").addEventListener("change", () => { loadSetups(); loadRuns(); });
+$("refresh-runs").addEventListener("click", loadRuns);
 $("setup").addEventListener("change", () => chooseSetup($("setup").value));
 $("search").addEventListener("input", renderSymbols);
 $("add-plot").addEventListener("click", () => addPlot([...hc.ticked]));
@@ -380,3 +412,4 @@ api.watchHealth(onHealth);
 setInterval(pollRun, POLL_MS);
 requestAnimationFrame(frame);
 loadSetups();
+loadRuns();
