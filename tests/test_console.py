@@ -240,6 +240,20 @@ def test_stop_from_the_page(page, service, streaming):
                   "&& window.hilConsole.plots[0].data[0].length > 100")
     assert page.evaluate("window.hilConsole.run.id") == run_id
     assert page.evaluate("window.hilConsole.plots[0].data[0][0]") == 0.0
+    # hold and resume from the page
+    page.click("#hold")
+    wait_js(page, "window.hilConsole.run.state === 'held'")
+    assert service.http.get(f"/api/runs/{run_id}").json()["state"] == "held"
+    page.click("#resume")
+    wait_js(page, "window.hilConsole.run.state === 'running'")
+    # a paused view keeps what it drew while the samples go on arriving
+    page.click("#pause")
+    drawn = page.evaluate("window.hilConsole.plots[0].draws")
+    held = page.evaluate("window.hilConsole.plots[0].data[0].length")
+    wait_js(page, f"window.hilConsole.plots[0].data[0].length > {held + 50}")
+    assert page.evaluate("window.hilConsole.plots[0].draws") == drawn
+    page.click("#pause")
+    wait_js(page, f"window.hilConsole.plots[0].draws > {drawn}")
     page.click("#stop")
     run = service.wait_run(run_id, ("done", "stopped", "faulted"))
     assert run["state"] == "stopped"

@@ -15,6 +15,7 @@ export class TracePlot {
     this.channels = channels;
     this.data = [[], ...channels.map(() => [])];
     this.dirty = false;
+    this.draws = 0;  // setData calls: a paused view makes none
     this.box = document.createElement("div");
     const head = document.createElement("div");
     head.className = "plot-head";
@@ -58,6 +59,7 @@ export class TracePlot {
   draw(windowS) {
     if (!this.dirty) return;
     this.dirty = false;
+    this.draws += 1;
     const t = this.data[0];
     if (windowS > 0 && t.length) {
       const end = t[t.length - 1];
