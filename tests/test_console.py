@@ -7,6 +7,7 @@ the run's trace file), stop and the e-stop key end the run, a note holding HTML 
 Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
 
 import asyncio
+import csv
 import re
 import time
 from pathlib import Path
@@ -227,6 +228,28 @@ def test_a_gain_changed_from_the_page_shows_in_the_trace(page, service, streamin
     wait_js(page, "window.hilConsole.plots[1].data[1].slice(-1)[0] === 900")
     log = service.http.get(f"/api/runs/{run_id}").json()["param_log"]
     assert any(entry.get("values", {}).get("ctrl.K_xx") == 900 for entry in log), log
+
+
+def test_a_csv_downloads_from_the_history(page, service, streaming, tmp_path):
+    if not any(re.fullmatch(r"/api/runs/\{[^}]+\}/trace[.{].*", r) for r in routes(service)):
+        pytest.xfail("the trace export route is not wired into hil/service/app.py in this tree")
+    open_console(page, service)
+    run_id = start_from_page(page, service, 1.0)
+    run = service.wait_run(run_id, ("done",))
+    wait_js(page, f"document.querySelector('#runs tr[data-run=\"{run_id}\"]')")
+    with page.expect_download() as got:
+        page.click(f"#runs tr[data-run='{run_id}'] button[data-file='trace.csv']")
+    path = tmp_path / "trace.csv"
+    got.value.save_as(path)
+    trace = load_trace(str(Path(run["run_dir"]) / "trace.htr"))
+    assert got.value.suggested_filename == f"run-{run_id}-trace.csv"
+    lines = [line for line in path.read_text().splitlines() if line and line[0] != "#"]
+    rows = list(csv.reader(lines))
+    column = [i for i, name in enumerate(rows[0]) if name.split(" [")[0] == "left.x"]
+    assert column, rows[0]
+    assert len(rows) - 1 == len(trace)  # a header row, then one row a tick
+    np.testing.assert_allclose([float(r[column[0]]) for r in rows[1:]], trace["left.x"],
+                               rtol=1e-8, atol=1e-12)
 
 
 def test_stop_from_the_page(page, service, streaming):

@@ -350,6 +350,31 @@ async function saveNotes() {
   }
 }
 
+// What a run's row offers to download: the exports (docs/service.md), the figure, the trace.
+const DOWNLOADS = [["csv", "trace.csv"], ["txt", "trace.txt"], ["mat", "trace.mat"],
+                   ["h5", "trace.h5"], ["mcap", "trace.mcap"], ["mf4", "trace.mf4"],
+                   ["png", "figure.png"], ["svg", "figure.svg"], ["htr", "files/trace.htr"]];
+
+// A download through fetch, so the tab's token goes with it (a link cannot carry it).
+async function download(runId, file) {
+  try {
+    const headers = api.token() ? { authorization: `Bearer ${api.token()}` } : {};
+    const response = await fetch(`/api/runs/${runId}/${file}`, { headers, cache: "no-store" });
+    if (!response.ok) throw new Error(`HTTP ${response.status}`);
+    const url = URL.createObjectURL(await response.blob());
+    const a = document.createElement("a");
+    a.href = url;
+    a.download = `run-${runId}-${file.split("/").pop()}`;
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 60000);
+    show(`run ${runId}: ${a.download}`);
+  } catch (e) {
+    show(`run ${runId} ${file}: ${e.message}`);
+  }
+}
+
 // The history, newest first (GET /api/runs): every cell is text, the notes included.
 async function loadRuns() {
   let page;
@@ -370,6 +395,18 @@ async function loadRuns() {
       if (i === cells.length - 1) td.className = "notes";
       tr.append(td);
     });
+    const files = document.createElement("td");
+    for (const [label, file] of DOWNLOADS) {
+      const button = document.createElement("button");
+      button.type = "button";
+      button.className = "file";
+      button.dataset.file = file;
+      button.textContent = label;
+      button.addEventListener("click", () => download(run.id, file));
+      files.append(button);
+    }
+    tr.dataset.run = String(run.id);
+    tr.append(files);
     return tr;
   });
   $("runs").replaceChildren(...rows);
