@@ -6,17 +6,16 @@ the run's trace file), stop and the e-stop key end the run, a note holding HTML 
 
 Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
 
-import asyncio
 import csv
 import re
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from playwright.sync_api import sync_playwright
 from service_process import ROOT, Service
+from starlette.testclient import TestClient
 
 from hil.loop.trace_file import load_trace
 from hil.service.app import ServiceConfig, create_app
@@ -148,36 +147,31 @@ def test_keyboard_reaches_every_control_and_both_sizes_render(page, service, tmp
         page.screenshot(path=str(tmp_path / f"console-{width}x{height}.png"))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the swagger-ui-bundle package (1.1.0) carries Swagger UI 3.20.3, which renders OpenAPI "
-    "3.0 only; FastAPI's document is 3.1.0, so /docs shows 'Unable to render this "
-    "definition' (no console error, no operations)"))
-def _get(app, path: str) -> httpx.Response:
-    async def go():
-        transport = httpx.ASGITransport(app=app, client=("10.1.2.3", 5555))
-        async with httpx.AsyncClient(transport=transport, base_url="http://192.168.1.20") as c:
-            return await c.get(path)
-    return asyncio.run(go())
-
-
 def test_console_files_are_open_beyond_loopback_and_nothing_else_is(tmp_path):
     """In process: bound to a lab address, the page and its files load without a token (the
     page then sends the one typed into it), with the console's CSP; the API still needs one;
     only the console's own files are served."""
     app = create_app(ServiceConfig(data_dir=tmp_path, token="t", host="192.168.1.20"))
+    # starlette's client runs the app on a thread of its own (this module's Playwright holds
+    # an event loop on this one); no lifespan: no rig is needed to serve files
+    client = TestClient(app, base_url="http://192.168.1.20")
     for path, kind in (("/", "text/html"), ("/console/console.js", "text/javascript"),
                        ("/console/console.css", "text/css"),
                        ("/vendor/uplot/uPlot.esm.js", "text/javascript")):
-        got = _get(app, path)
+        got = client.get(path)
         assert got.status_code == 200, (path, got.text)
         assert got.headers["content-type"].startswith(kind)
         assert got.headers["content-security-policy"].startswith("default-src 'self'")
-    assert _get(app, "/api/runs").status_code == 401
+    assert client.get("/api/runs").status_code == 401
     for path in ("/console/package.json", "/console/README.md", "/console/..%2Fpyproject.toml",
                  "/vendor/uplot/uPlot.cjs.js", "/vendor/uplot/..%2F..%2F..%2Fpackage.json"):
-        assert _get(app, path).status_code == 404, path
+        assert client.get(path).status_code == 404, path
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "the swagger-ui-bundle package (1.1.0) carries Swagger UI 3.20.3, which renders OpenAPI "
+    "3.0 only; FastAPI's document is 3.1.0, so /docs shows 'Unable to render this "
+    "definition' (no console error, no operations)"))
 def test_docs_load_clean(page, service):
     page.goto(service.url + "/docs")
     page.wait_for_selector(".swagger-ui .opblock", timeout=PAGE_WAIT_S * 1000)

@@ -63,6 +63,7 @@ function onHealth(up, health) {
   if (!up) return;
   $("health").textContent = `rig ${health.rig} (${health.profile}), ${health.state}`;
   if (health.run && (!hc.run || hc.run.id !== health.run)) attach(health.run);
+  else if (health.run && streamBroke()) restartStream();
 }
 
 // -- setups and symbols -----------------------------------------------------------------
@@ -164,6 +165,18 @@ function removePlot(plot) {
 
 let socket = null;
 let generation = 0;
+let retryAt = 0;
+const RETRY_MS = 2000;
+const BAD_QUERY = 4422;  // the stream refused its parameters: asking again would not help
+
+// The run still goes but its stream closed before its end (a dropped link): open it again,
+// at most every RETRY_MS; the replay from tick 0 fills in what the page missed.
+function streamBroke() {
+  if (socket || hc.stream.end || hc.stream.state === "opening" || hc.stream.refused) return false;
+  if (performance.now() < retryAt) return false;
+  retryAt = performance.now() + RETRY_MS;
+  return true;
+}
 
 function closeStream() {
   generation += 1;
@@ -226,6 +239,7 @@ async function restartStream() {
     closed(event) {
       if (mine !== generation) return;
       socket = null;
+      if (event.code === BAD_QUERY) hc.stream.refused = true;
       if (!hc.stream.end) {
         hc.stream.state = event.reason ? `closed: ${event.reason}` : "closed";
       }
@@ -238,6 +252,8 @@ async function restartStream() {
   } catch (e) {
     if (mine === generation) {
       hc.stream.state = "failed";
+      hc.stream.refused = e instanceof api.ApiError;  // the service said no: not the link
+      retryAt = performance.now() + RETRY_MS;
       show(`stream: ${e.message}`);
     }
   }
