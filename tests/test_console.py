@@ -34,6 +34,8 @@ def service(tmp_path_factory):
     got = svc.http.post("/api/setups", params={"name": "line"}, content=SETUP.read_bytes(),
                         headers={**svc.auth, **TOML})
     assert got.status_code == 201, got.text
+    # the first symbol table in a fresh tree compiles the loop's kernels: here, not in a page
+    assert svc.http.get("/api/setups/line/symbols", timeout=300).status_code == 200
     yield svc
     assert not svc.kill(), "children of hil serve outlived it"
 
