@@ -22,6 +22,7 @@ from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
 from hil.loop import shm
 from hil.service import errors
+from hil.service.console import mount_console
 from hil.service.estop import router as estop_router
 from hil.service.frames import TicketStore
 from hil.service.runs import Rig, RunManager, prune
@@ -193,6 +194,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi
+    mount_console(app)
     app.add_middleware(Door, tokens=TokenBook(config.token, store), allowed_hosts=config.hosts,
                        loopback=is_loopback(config.host), body_limit=config.body_limit)
     return app
