@@ -21,16 +21,18 @@ fi
 target="."
 [ $# -gt 0 ] && target=".[$1]"
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$target"
-# The console's plotting library, pinned by web/package-lock.json (Debian ships npm apart
-# from node). Done again only when the lock file is newer than the installed copy.
+# The console's plotting library and the service's /docs page (uPlot, swagger-ui-dist),
+# pinned by web/package-lock.json (Debian ships npm apart from node). Done again only when the
+# lock file is newer than the installed copy. No package's install scripts run: these are
+# static files, and one of swagger-ui-dist's dependencies would only report the install.
 if ! command -v npm >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
     apt-get update -qq && apt-get install -y -qq npm >/dev/null
 fi
 if command -v npm >/dev/null; then
     if [ ! -f web/node_modules/.package-lock.json ] \
        || [ web/package-lock.json -nt web/node_modules/.package-lock.json ]; then
-        npm ci --prefix web --silent --no-audit --no-fund >/dev/null
+        npm ci --prefix web --silent --no-audit --no-fund --ignore-scripts >/dev/null
     fi
 else
-    echo "scripts/env.sh: npm is missing: the web console has no uPlot (install npm)" >&2
+    echo "scripts/env.sh: npm is missing: no web console and no /docs page (install npm)" >&2
 fi

@@ -7,7 +7,6 @@ the run's trace file), stop and the e-stop key end the run, a note holding HTML 
 Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
 
 import csv
-import re
 import time
 from pathlib import Path
 
@@ -78,19 +77,6 @@ def wait_js(tab, expression: str, timeout_s: float = PAGE_WAIT_S):
             return value
         assert time.monotonic() < end, f"still false after {timeout_s} s: {expression}"
         time.sleep(0.05)
-
-
-def routes(service) -> set[str]:
-    return set(service.http.get("/openapi.json").json()["paths"])
-
-
-@pytest.fixture
-def streaming(service):
-    """The page streams every run it starts; without the stream-ticket route in this tree
-    the test cannot pass."""
-    if not any(re.fullmatch(r"/api/runs/\{[^}]+\}/stream-ticket", r) for r in routes(service)):
-        pytest.xfail("POST /api/runs/{id}/stream-ticket is not wired into hil/service/app.py "
-                     "in this tree")
 
 
 def open_console(tab, service, token: bool = True):
@@ -170,17 +156,13 @@ def test_console_files_are_open_beyond_loopback_and_nothing_else_is(tmp_path):
         assert client.get(path).status_code == 404, path
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the swagger-ui-bundle package (1.1.0) carries Swagger UI 3.20.3, which renders OpenAPI "
-    "3.0 only; FastAPI's document is 3.1.0, so /docs shows 'Unable to render this "
-    "definition' (no console error, no operations)"))
 def test_docs_load_clean(page, service):
     page.goto(service.url + "/docs")
     page.wait_for_selector(".swagger-ui .opblock", timeout=PAGE_WAIT_S * 1000)
     assert page.locator(".swagger-ui .opblock").count() > 10
 
 
-def test_live_points_arrive_in_the_plot(page, service, streaming):
+def test_live_points_arrive_in_the_plot(page, service):
     open_console(page, service)
     run_id = start_from_page(page, service, 4.0)
     # points arrive while the run still goes
@@ -207,7 +189,7 @@ def test_live_points_arrive_in_the_plot(page, service, streaming):
             np.testing.assert_array_equal(paths[arm][axis], trace[f"{arm}.{axis}"][wanted])
 
 
-def test_a_gain_changed_from_the_page_shows_in_the_trace(page, service, streaming):
+def test_a_gain_changed_from_the_page_shows_in_the_trace(page, service):
     open_console(page, service)
     page.fill("#search", "ctrl.K_")
     page.check("#symbols input[value='ctrl.K_xx']")
@@ -226,9 +208,7 @@ def test_a_gain_changed_from_the_page_shows_in_the_trace(page, service, streamin
     assert any(entry.get("values", {}).get("ctrl.K_xx") == 900 for entry in log), log
 
 
-def test_a_csv_downloads_from_the_history(page, service, streaming, tmp_path):
-    if not any(re.fullmatch(r"/api/runs/\{[^}]+\}/trace[.{].*", r) for r in routes(service)):
-        pytest.xfail("the trace export route is not wired into hil/service/app.py in this tree")
+def test_a_csv_downloads_from_the_history(page, service, tmp_path):
     open_console(page, service)
     run_id = start_from_page(page, service, 1.0)
     run = service.wait_run(run_id, ("done",))
@@ -248,7 +228,7 @@ def test_a_csv_downloads_from_the_history(page, service, streaming, tmp_path):
                                rtol=1e-8, atol=1e-12)
 
 
-def test_stop_from_the_page(page, service, streaming):
+def test_stop_from_the_page(page, service):
     open_console(page, service)
     run_id = start_from_page(page, service, 60.0)
     wait_js(page, "window.hilConsole.run.state === 'running' "
@@ -300,9 +280,7 @@ def test_the_estop_key_sends_no_token_from_a_text_field(page, service):
     assert page.input_value("#notes") == "typing a note"
 
 
-def test_estop_key_with_the_focus_in_a_text_field(page, service, streaming):
-    if "/api/estop" not in routes(service):
-        pytest.xfail("POST /api/estop is not in this tree yet (another helper's route)")
+def test_estop_key_with_the_focus_in_a_text_field(page, service):
     open_console(page, service)
     run_id = start_from_page(page, service, 60.0)
     wait_js(page, "window.hilConsole.run.state === 'running'", timeout_s=90)
@@ -315,7 +293,7 @@ def test_estop_key_with_the_focus_in_a_text_field(page, service, streaming):
     assert reset.is_success, reset.text
 
 
-def test_a_note_holding_html_stays_text(page, service, streaming):
+def test_a_note_holding_html_stays_text(page, service):
     note = '<img src=x onerror="window.pwned = 1"> <b>bold?</b>'
     open_console(page, service)
     run_id = start_from_page(page, service, 1.0)

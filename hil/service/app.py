@@ -3,7 +3,8 @@ store and one run manager, behind the door of hil.service.security; uvicorn serv
 serve`), and tests drive it in process through httpx's ASGI transport as well.
 
 The API is under /api; /docs is Swagger UI served from the service itself (the files of the
-swagger-ui-bundle package, nothing from a CDN) with a Content-Security-Policy that allows only
+npm package swagger-ui-dist, pinned in web/package-lock.json and installed by scripts/env.sh;
+nothing from a CDN) with a Content-Security-Policy that allows only
 what that page loads: its script, its style sheet, its images and the OpenAPI document, all
 from this origin."""
 
@@ -13,7 +14,6 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import swagger_ui_bundle
 from fastapi import FastAPI, HTTPException
 from fastapi.responses import FileResponse, HTMLResponse, Response
 
@@ -22,7 +22,7 @@ from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
 from hil.loop import shm
 from hil.service import errors
-from hil.service.console import mount_console
+from hil.service.console import WEB, mount_console
 from hil.service.estop import router as estop_router
 from hil.service.frames import TicketStore
 from hil.service.runs import Rig, RunManager, prune
@@ -35,7 +35,7 @@ from hil.service.stream import StreamSource, stream_router
 from hil.service.traces import router as traces_router
 
 _logger = logging.getLogger("hil.service")
-ASSETS = Path(swagger_ui_bundle.swagger_ui_path)
+ASSETS = WEB / "node_modules" / "swagger-ui-dist"
 ASSET_NAME = re.compile(r"[A-Za-z0-9_.-]+\.(js|css|png)")
 DOCS_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
             "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
