@@ -76,8 +76,13 @@ def stop_ticks(loop: dict) -> tuple[int, int]:
                                       (signal.SIGINT, "sim")])
 def test_a_signal_mid_motion_brings_the_arms_to_rest_then_zero_torque(tmp_path, monkeypatch,
                                                                       sig, rig):
-    events = tmp_path / "events.jsonl"
-    monkeypatch.setenv(EVENTS_ENV, str(events))  # the stand-in, in process or `hil sim`
+    # The stand-in's events: the in-process one writes them where HIL_SIM_EVENTS says, a
+    # `hil sim` the run starts into the run directory (`--events`, the run record's source).
+    if rig == "lockstep":
+        events = tmp_path / "events.jsonl"
+        monkeypatch.setenv(EVENTS_ENV, str(events))
+    else:
+        events = tmp_path / "run" / "sim-events.jsonl"
     profile = LOCKSTEP if rig == "lockstep" else VM
     if rig == "sim":  # a slower move: a VM's stalls then read as less speed (issue 16, 5.)
         setup = dict(SETUP, phases=[dict(SETUP["phases"][0], duration_s=4.0)])

@@ -55,9 +55,17 @@ def test_host_names_and_origins():
 
 
 def test_the_estop_path_needs_no_token_and_its_reset_does(app):
-    # no route behind it yet: the door lets it through (404), never asks for a token
-    assert _call(app, "POST", "/api/estop").status_code == 404
+    """The e-stop is accepted with no token, a wrong one or a body past the limit (a token
+    only names who pressed it); its reset needs a valid token."""
+    for headers, body in (({}, b""), ({"authorization": "Bearer wrong"}, b""),
+                          ({}, b"x" * (2 << 20))):
+        got = _call(app, "POST", "/api/estop", headers=headers, content=body)
+        assert got.status_code == 200 and got.json()["accepted"], got.text
     assert _call(app, "POST", "/api/estop/reset").status_code == 401
+    assert _call(app, "POST", "/api/estop/reset", headers={"authorization": "Bearer wrong"}
+                 ).status_code == 403
+    reset = _call(app, "POST", "/api/estop/reset", headers=AUTH)
+    assert reset.status_code == 200 and reset.json()["was"]["client"], reset.text
     assert _call(app, "GET", "/api/health", host="rebinding.example").status_code == 421
 
 
