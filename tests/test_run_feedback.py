@@ -155,6 +155,8 @@ def test_the_stand_ins_watchdog_trips_are_in_a_sim_runs_record(tmp_path):
         words = next(line for line in _stderr_until(proc, "trace ", 240).splitlines()
                      if "loop pid" in line).split()
         loop = int(words[words.index("loop") + 2].rstrip(","))
+        # once it ticks (the host's frames feed the bridge and its watchdog is armed)
+        wait_ticks(proc, words[words.index("segments") + 1].rstrip(",").removesuffix("_*"), 50)
         os.kill(loop, signal.SIGSTOP)
         time.sleep(0.3)
         os.kill(loop, signal.SIGCONT)
