@@ -318,5 +318,6 @@ def test_the_demo_starts_a_paced_run_a_newcomer_can_watch(tmp_path):
         assert run["setup_name"] == "demo" and run["paced"] and run["started_by"] == "admin"
         out = svc.output()
         assert f"{svc.url}/docs" in out and "curl -s -H" in out and f"{svc.url}/api/runs/1" in out
+        assert f"console   {svc.url}/ " in out
     finally:
         assert not svc.kill()

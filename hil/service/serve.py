@@ -144,7 +144,8 @@ def main(argv=None) -> int:
         _say("token: HIL_TOKEN's")
     _say(f"rig {config.rig.kind}, data in {data}, disk budget {config.disk_budget / GB:g} GB")
     auth = f"$(cat {data / 'token'})" if token is None else "$HIL_TOKEN"
-    _say(f"API docs  {base}/docs\n  the API   {base}/api (health: {base}/api/health)\n"
+    _say(f"console   {base}/ (web/README.md)\n  API docs  {base}/docs\n"
+         f"  the API   {base}/api (health: {base}/api/health)\n"
          f"  try       curl -s -H \"Authorization: Bearer {auth}\" {base}/api/runs")
     # No per-message deflate: compressing every stream frame costs CPU the loop shares.
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port,
