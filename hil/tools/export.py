@@ -9,13 +9,15 @@ import sys
 from pathlib import Path
 
 from hil.errors import FieldError, SetupInvalid
-from hil.experiment.arguments import FieldArgumentParser, UsageRefused
+from hil.experiment.arguments import FieldArgumentParser, UsageRefused, output_refused, refuse
 from hil.experiment.export import FORMATS, default_path, export
+
+PROG = "hil export"
 
 
 def parser() -> argparse.ArgumentParser:
     p = FieldArgumentParser(
-        prog="hil export", description=__doc__.splitlines()[0].split(": ", 1)[-1],
+        prog=PROG, description=__doc__.splitlines()[0].split(": ", 1)[-1],
         epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (`hil run --out`)")
     p.add_argument("--format", required=True, choices=list(FORMATS),
@@ -34,30 +36,25 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _refuse(e: FieldError) -> int:
-    print(f"hil export: {e.field}: {e.reason}", file=sys.stderr)
-    return 2
-
-
 def main(argv=None) -> int:
     try:
         args = parser().parse_args(sys.argv[1:] if argv is None else argv)
     except UsageRefused as exc:
-        return _refuse(exc.error)
+        return refuse(PROG, exc.error)
     channels = None if args.channels is None else [
         c for arg in args.channels for c in arg.split(",") if c]
     out = args.output if args.output is not None else default_path(args.run_dir, args.format)
-    if out.is_dir() or not out.absolute().parent.is_dir():
-        return _refuse(FieldError("--output", f"{out}: not a file in an existing folder"))
+    refused = output_refused(out)
+    if refused is not None:
+        return refuse(PROG, refused)
     try:
         path = export(args.run_dir, args.format, out, channels=channels, from_s=args.from_s,
                       to_s=args.to_s, max_points=args.max_points)
     except SetupInvalid as exc:  # the fields are ExportSource's option names
-        for e in exc.errors:
-            option = e.field if e.field == "RUN_DIR" else "--" + e.field.replace("_", "-")
-            print(f"hil export: {option}: {e.reason}", file=sys.stderr)
-        return 2
+        return refuse(PROG, *(FieldError(e.field if e.field == "RUN_DIR" else
+                                         "--" + e.field.replace("_", "-"), e.reason)
+                              for e in exc.errors))
     except OSError as exc:
-        return _refuse(FieldError("--output", f"{out}: {exc.strerror or exc}"))
+        return refuse(PROG, FieldError("--output", f"{out}: {exc.strerror or exc}"))
     print(path)
     return 0

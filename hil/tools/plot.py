@@ -8,13 +8,15 @@ import sys
 from pathlib import Path
 
 from hil.errors import FieldError, SetupInvalid
-from hil.experiment.arguments import FieldArgumentParser, UsageRefused
+from hil.experiment.arguments import FieldArgumentParser, UsageRefused, output_refused, refuse
 from hil.experiment.figure import FIGURE_FORMATS, save_figure
+
+PROG = "hil plot"
 
 
 def parser() -> argparse.ArgumentParser:
     p = FieldArgumentParser(
-        prog="hil plot", description=__doc__.split("\n\n")[0].split(": ", 1)[-1],
+        prog=PROG, description=__doc__.split("\n\n")[0].split(": ", 1)[-1],
         epilog="exit codes: 0 written, 2 refused (the option and the reason on stderr)")
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (`hil run --out`)")
     p.add_argument("--format", choices=FIGURE_FORMATS, default="png",
@@ -25,27 +27,21 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _refuse(e: FieldError) -> int:
-    print(f"hil plot: {e.field}: {e.reason}", file=sys.stderr)
-    return 2
-
-
 def main(argv=None) -> int:
     try:
         args = parser().parse_args(sys.argv[1:] if argv is None else argv)
     except UsageRefused as exc:
-        return _refuse(exc.error)
+        return refuse(PROG, exc.error)
     run = Path(args.run_dir).resolve()
     out = args.output if args.output is not None else run.with_name(f"{run.name}.{args.format}")
-    if out.is_dir() or not out.absolute().parent.is_dir():
-        return _refuse(FieldError("--output", f"{out}: not a file in an existing folder"))
+    refused = output_refused(out)
+    if refused is not None:
+        return refuse(PROG, refused)
     try:
         path = save_figure(args.run_dir, out, args.format)
     except SetupInvalid as exc:
-        for e in exc.errors:
-            print(f"hil plot: {e.field}: {e.reason}", file=sys.stderr)
-        return 2
+        return refuse(PROG, *exc.errors)
     except OSError as exc:
-        return _refuse(FieldError("--output", f"{out}: {exc.strerror or exc}"))
+        return refuse(PROG, FieldError("--output", f"{out}: {exc.strerror or exc}"))
     print(path)
     return 0
