@@ -55,6 +55,12 @@ class RigInterface(ABC):
         """The first exchange (zero torque); the measurement it gives."""
         return self.read()
 
+    def homing(self) -> dict | None:
+        """What the drivers keep of where `start` cleared the counters (their own record,
+        which a persistent rig's keeper gives back to read the counters against), or None
+        for a rig that powers up at its home pose every time."""
+        return None
+
     def calibrate_accelerometers(self, ticks: int = 200) -> dict:
         """Every accelerometer's bias (m/s^2) by (arm, axis), from `ticks` frames at rest."""
         return {}

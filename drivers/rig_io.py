@@ -15,7 +15,7 @@ from numba import njit
 
 from drivers.accel import ACC_FIELDS, AccelChannel, accel_convert
 from drivers.compiled import Pinned
-from drivers.encoder import ENC_FIELDS, EncoderChannel, encoder_update
+from drivers.encoder import COUNTER_BITS, ENC_FIELDS, ENC_LAST, EncoderChannel, encoder_update
 from drivers.errors import DriveAlarmError, DriverError
 from drivers.interface import Measurement, RigInterface
 from drivers.rig import ARMS, N_DAC, RigDescription
@@ -134,6 +134,8 @@ class RigIO(RigInterface):
         self._late = 0  # the board's late_answers when the frame in use came
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
         self.clamped = 0  # ticks where a command exceeded a torque limit
+        self._kept_homing: dict | None = None  # keep(): what start and calibration take
+        self._kept_bias: dict | None = None
         # command_kernel without numba's per-call dispatch (drivers.compiled), while write
         # is given the torque array it was pinned for.
         self._command_pin, self._commanded = Pinned(command_kernel), None
@@ -202,11 +204,37 @@ class RigIO(RigInterface):
         for j, chain in zip(self._joints, self._chains, strict=True):
             chain.clear_alarms(j.axis)
 
+    def keep(self, homing: dict | None = None, accel_bias: dict | None = None):
+        """Before `start`: read the counters against `homing` (a `homing()` record of this
+        rig, taken when it stood at its home pose) instead of clearing them where it stands,
+        and take `accel_bias` (m/s^2 by "arm.axis", a `calibrate_accelerometers` result)
+        instead of measuring. A persistent rig is homed once and every run after reads
+        the angles it really has (docs/service.md "The rig")."""
+        if homing is not None:
+            counters = homing.get("counters") if isinstance(homing, dict) else None
+            if not isinstance(counters, list) or len(counters) != len(self._joints):
+                raise DriverError(f"a homing record has one counter reading per joint "
+                                  f"({len(self._joints)}), got {homing!r}")
+        self._kept_homing, self._kept_bias = homing, accel_bias
+
     def start(self) -> Measurement:
-        """First exchange (zero torque), counters cleared at the home pose."""
+        """First exchange (zero torque); the counters cleared at the home pose, or read
+        against the kept homing (`keep`)."""
         self.write(np.zeros((2, 2)))
-        self.clear_counters()
+        kept = self._kept_homing
+        if kept is None:
+            self.clear_counters()
+        else:
+            for enc, raw in zip(self._encoders, kept["counters"], strict=True):
+                enc.clear(int(raw))
+            self._convert()
         return self.read()
+
+    def homing(self) -> dict:
+        """The counters' readings where they were cleared (`start`), joint order L1, L2, R1,
+        R2: the record `keep` takes back, kept as it is by whoever keeps it."""
+        return {"counters": [(int(e.row[ENC_LAST]) - e.counts) % (1 << COUNTER_BITS)
+                             for e in self._encoders]}
 
     def clear_counters(self):
         """Take the present counter values as each joint's zero offset."""
@@ -220,7 +248,14 @@ class RigIO(RigInterface):
         return int(self.frame.counters[j.counter_channel])
 
     def calibrate_accelerometers(self, ticks: int = 200) -> dict:
-        """Bias of every accelerometer from `ticks` frames at rest with zero torque."""
+        """Bias of every accelerometer (m/s^2, by (arm, axis)) from `ticks` frames at rest
+        with zero torque, or the kept ones (`keep`)."""
+        kept = self._kept_bias
+        if kept is not None:
+            for (arm, axis), (_, chan) in self._accels.items():
+                chan.bias = float(kept[f"{ARMS[arm]}.{'xy'[axis]}"])
+            self._convert()
+            return {key: chan.bias for key, (_, chan) in self._accels.items()}
         codes = {key: [] for key in self._accels}
         for _ in range(ticks):
             self.write(np.zeros((2, 2)))

@@ -18,19 +18,21 @@ at exit. docs/wire.md lists them. The in-process stand-in of a lockstep run writ
 servo and DAC events to HIL_SIM_EVENTS (hil.standin.open_lockstep).
 
 The control socket (a UDP port on 127.0.0.1, `control` in the connection) takes JSON
-datagrams from the host. `{"op": "run_start", "seq": U, "host_seq": S, "period_s": T}` says a
-run's tick 0 read the I/O bridge's up frame U and wrote host frame S (without S: the one
-after the frame U answered, which a stale U makes early) and its ticks are T apart: the
-faults on the `run` clock then count the run's time in host frames (one per tick) from S,
-not in plant time, so a loop that skips deadlines keeps its faults on its ticks, and each host
-frame is answered with the faults due by then (StandIn.answer). The mark is
-exact however late the datagram comes (the frames are counted by their seq; a fault due
-before it came begins when it comes). The mark of another run
+datagrams from the host. `{"op": "pose"}` is answered to its sender with the plant's own
+time, joint angles and speeds (the stand-in's ground truth). `{"op": "run_start", "seq": U,
+"host_seq": S, "period_s": T}` says a run's tick 0 read the I/O bridge's up frame U and
+wrote host frame S (without S: the one after the frame U answered, which a stale U makes
+early) and its ticks are T apart: the faults on the `run` clock then count the run's time in
+host frames (one per tick) from S, not in plant time, so a loop that skips deadlines keeps
+its faults on its ticks, and each host frame is answered with the faults due by then
+(StandIn.answer). The mark is exact however late the datagram comes (the frames are counted
+by their seq; a fault due before it came begins when it comes). The mark of another run
 (another U) starts the faults again on its clock. Each fault's beginning is reported with
 the seq of the first up frame sent after it and its number after U (`frames`), which the
 run's trace (`rig.seq`) turns into the tick that read it.
 """
 
+import contextlib
 import json
 import math
 import os
@@ -258,11 +260,14 @@ class StandInServer:
         """Take the host's datagrams on the control socket (module docstring)."""
         while True:
             try:
-                data = self.control.recv(4096)
+                data, sender = self.control.recvfrom(4096)
             except BlockingIOError:
                 return
             try:
                 msg = json.loads(data)
+                if msg.get("op") == "pose":
+                    self._send_pose(sender)
+                    continue
                 seq = int(msg["seq"]) % SEQ_SPAN if msg.get("op") == "run_start" else None
                 period = float(msg.get("period_s", self.links.period_s))
                 host_seq = None if msg.get("host_seq") is None else int(msg["host_seq"])
@@ -272,6 +277,14 @@ class StandInServer:
                                                  and self.run_start["seq"] == seq):
                 continue  # not a mark, or this run's again
             self._mark_run_start(seq, period, host_seq)
+
+    def _send_pose(self, sender):
+        """The plant's own state, answered to whoever asked: the stand-in's ground truth
+        (plant time t s, q rad, qd rad/s, [arm, joint]), for a check of the host's angles."""
+        p = self.standin.plant
+        reply = {"t": p.t, "q": p.q.tolist(), "qd": p.qd.tolist()}
+        with contextlib.suppress(OSError):  # the asker went away: nobody to tell
+            self.control.sendto(json.dumps(reply).encode(), sender)
 
     def _mark_run_start(self, seq: int, period: float, host_seq: int | None):
         """A run's tick 0 read up frame `seq` and wrote host frame `host_seq` (None: the

@@ -82,5 +82,18 @@ class Busy(HilError):
         return {"error": type(self).__name__, "detail": str(self), "holder": self.holder}
 
 
+class RigFailed(HilError):
+    """The rig did not do what was asked (a rig operation's session did not come up, or
+    faulted): `reason` is the loop's."""
+
+    def __init__(self, operation: str, reason: str):
+        self.operation, self.reason = operation, reason
+        super().__init__(f"rig {operation} failed: {reason}")
+
+    def to_dict(self) -> dict:
+        return {"error": type(self).__name__, "detail": str(self),
+                "operation": self.operation, "reason": self.reason}
+
+
 class TraceFormatError(HilError, ValueError):
     """A file that is not a trace of this format, or a damaged one."""

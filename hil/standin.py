@@ -210,6 +210,20 @@ class SimFaultClock:
         self._socket.close()
 
 
+def sim_pose(control: dict, timeout_s: float = 1.0) -> dict:
+    """The stand-in process's own plant state, asked on its control socket (`control` of its
+    connection line): `t` (s), `q` (rad) and `qd` (rad/s), [arm, joint] lists: the ground
+    truth the host's angles are judged against. TimeoutError without an answer."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(timeout_s)
+        sock.sendto(b'{"op": "pose"}', (str(control["host"]), int(control["port"])))
+        try:
+            return json.loads(sock.recv(4096))
+        except TimeoutError:
+            raise TimeoutError(f"the stand-in at {control['host']}:{control['port']} did not "
+                               f"answer a pose request within {timeout_s} s") from None
+
+
 class SimProcess:
     """`hil sim ARGS` as a child process; `connection` is its JSON line.
 

@@ -92,6 +92,7 @@ TIERS = {
     "test_service_fuzz.py": "cli",
     "test_service_restart.py": "cli",
     "test_service_sim.py": "cli",
+    "test_service_rig.py": "cli",
     "test_run_faults.py": "cli",
     "test_service_traces.py": "cli",
     "test_figure.py": "cli",

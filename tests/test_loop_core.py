@@ -208,7 +208,7 @@ def test_start_pose_move_while_configuring(prefix):
     result = loop.run()
     assert result.state == "done", result.fault_detail
     assert result.configure["start_move"]["error_rad"] < 0.05
-    assert set(result.configure["accel_bias"]) == {"(0, 0)", "(0, 1)", "(1, 0)", "(1, 1)"}
+    assert set(result.configure["accel_bias"]) == {"left.x", "left.y", "right.x", "right.y"}
     assert [t["to"] for t in result.transitions[:3]] == ["configuring", "armed", "running"]
     loop.close(unlink=True)
 

@@ -1,7 +1,8 @@
 """`hil serve --rig sim`: the service owns one `hil sim` process for its lifetime and runs free
 against it under the `vm` profile; a run asking for a looser profile is refused; at the end
-the stand-in process goes with the service. `hil serve --rig FILE`: the `rig` profile, and
-the rig's claim held by another process refuses a start with that holder."""
+the stand-in process goes with the service. `hil serve --rig FILE`: the `rig` profile, a
+start refused unhomed, and the rig's claim held by another process refuses homing with that
+holder."""
 
 import json
 import os
@@ -35,6 +36,8 @@ def test_the_sim_rig_lives_with_the_service_and_runs_go_free_on_it(tmp_path):
         loose = http.post("/api/runs", headers=auth, json={"setup": "jpd", "profile":
                                                            "lockstep"})
         assert loose.status_code == 422 and loose.json()["field"] == "profile"
+        # the stand-in powers up at its home pose: homed there, as an operator would
+        assert http.post("/api/rig/home", headers=auth, timeout=300).status_code == 200
         with Client(svc.url, data_dir=svc.data_dir) as hil:
             rid = hil.start("jpd", duration_s=1.0)["id"]
             record = hil.wait(rid, timeout_s=120)
@@ -65,8 +68,10 @@ def test_a_rig_claimed_by_someone_else_refuses_the_start_with_its_holder(tmp_pat
                 content=(ROOT / "examples" / "joint-pd.toml").read_bytes()).status_code == 201
             loose = http.post("/api/runs", headers=auth, json={"setup": "jpd", "profile": "vm"})
             assert loose.status_code == 422 and "looser than 'rig'" in loose.json()["reason"]
+            unhomed = http.post("/api/runs", headers=auth, json={"setup": "jpd"})
+            assert unhomed.status_code == 409 and unhomed.json()["state"] == "unhomed"
             with claim_connection(sim.connection):
-                got = http.post("/api/runs", headers=auth, json={"setup": "jpd"})
+                got = http.post("/api/rig/home", headers=auth, timeout=120)
             assert got.status_code == 409 and got.json()["holder"]["pid"] == os.getpid()
             assert http.get("/api/runs").json()["runs"] == []
         finally:

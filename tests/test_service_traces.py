@@ -7,24 +7,18 @@ refusals (unknown run, channel, range; a pruned trace); the run's figure. The ti
 service bound beyond loopback is checked in process (binding 0.0.0.0 in a test would open the
 machine's network)."""
 
-import csv
-import io
-import json
 import threading
 import time
 import tomllib
 import xml.etree.ElementTree as ET
 
-import h5py
 import httpx
 import numpy as np
 import pytest
-import scipy.io
-from asammdf import MDF
 from matplotlib.image import imread
-from mcap.reader import make_reader
 from service_process import ROOT, Service
 from starlette.testclient import TestClient, WebSocketDenialResponse
+from trace_formats import read_back
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -226,40 +220,6 @@ def _download(service, run, fmt: str, **params) -> httpx.Response:
     return got
 
 
-def _read(fmt: str, data: bytes, tmp_path) -> dict:
-    """Each format read back with its own library: column name -> values."""
-    path = tmp_path / f"x.{fmt}"
-    path.write_bytes(data)
-    if fmt == "txt":
-        names = data.decode().splitlines()[1].split()[1:]
-        return dict(zip(names, np.loadtxt(path, comments="%").T, strict=True))
-    if fmt == "csv":
-        rows = list(csv.reader(io.StringIO(data.decode())))
-        names = [h.split(" [")[0] for h in rows[0]]
-        return dict(zip(names, np.array(rows[1:], dtype=np.float64).T, strict=True))
-    if fmt == "mat":
-        m = scipy.io.loadmat(path, simplify_cells=True)
-        return {channel: np.ravel(m[var]) for var, channel in m["hil_names"].items()}
-    if fmt == "h5":
-        with h5py.File(path, "r") as f:
-            return {k: g[k][()] for g in (f["time"], f["channels"]) for k in g}
-    if fmt == "mcap":
-        with open(path, "rb") as f:
-            rows = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
-
-        def at(obj, name):
-            for part in name.split("."):
-                obj = obj[part]
-            return obj
-
-        return {n: np.array([at(r, n) for r in rows]) for n in ["tick", *EXPORTED]}
-    mdf = MDF(path)
-    try:
-        return {n: mdf.get(n).samples.astype(np.float64) for n in ["tick", *EXPORTED]}
-    finally:
-        mdf.close()
-
-
 MEDIA = {"txt": "text/plain", "csv": "text/csv", "mat": "application/x-matlab-data",
          "h5": "application/x-hdf5", "mcap": "application/x-mcap", "mf4": "application/x-mdf"}
 
@@ -268,7 +228,7 @@ MEDIA = {"txt": "text/plain", "csv": "text/csv", "mat": "application/x-matlab-da
 def test_every_format_reads_back_equal_to_the_trace_file(service, run, fmt, tmp_path):
     got = _download(service, run, fmt)
     assert got.headers["content-type"].split(";")[0] == MEDIA[fmt]
-    columns = _read(fmt, got.content, tmp_path)
+    columns = read_back(fmt, got.content, tmp_path, EXPORTED)
     trace = run["trace"]
     np.testing.assert_array_equal(columns["tick"], trace["tick"])
     for name in EXPORTED:
@@ -277,7 +237,7 @@ def test_every_format_reads_back_equal_to_the_trace_file(service, run, fmt, tmp_
 
 def test_a_range_and_max_points(service, run, tmp_path):
     got = _download(service, run, "csv", from_s=0.5, to_s=1.5, max_points=100)
-    columns = _read("csv", got.content, tmp_path)
+    columns = read_back("csv", got.content, tmp_path, EXPORTED)
     ticks = columns["tick"].astype(np.int64)
     assert ticks[0] == 500 and ticks[-1] <= 1500 and len(ticks) <= 100
     step = int(np.diff(ticks)[0])

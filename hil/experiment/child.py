@@ -30,6 +30,7 @@ from drivers.errors import LinkOpenError, RigDescriptionError
 from hil.errors import SetupInvalid
 from hil.experiment.controller import free_parts, lockstep_parts
 from hil.experiment.demo_parts import free_demo, lockstep_demo
+from hil.experiment.rig_operator import rig_parts
 from hil.loop import shm
 from hil.loop.commands import CommandClient
 from hil.loop.core import Loop, LoopConfig, LoopParts, segment_names
@@ -43,6 +44,7 @@ FACTORIES = {
     "setup.free": free_parts,  # a setup against `hil sim` or a rig (its connection)
     "demo.lockstep": lockstep_demo,  # the joint PD on the in-process stand-in
     "demo.free": free_demo,  # the joint PD against `hil sim` or a rig
+    "rig.free": rig_parts,  # the rig operator of the warm rig session (jog, move)
 }
 
 

@@ -588,12 +588,15 @@ def lockstep_parts(setup: dict, duration_s: float | None = None,
 
 
 def free_parts(setup: dict, connection: dict, duration_s: float | None = None,
-               profile: str = "rig") -> LoopParts:
+               profile: str = "rig", homing: dict | None = None,
+               accel_bias: dict | None = None) -> LoopParts:
     """Factory ("hil.experiment.controller:free_parts"): the setup against the stand-in process or
     a rig, over the links in `connection` (the JSON line `hil sim` prints), the CiA-402
     drives' heartbeat and SYNC timeouts from the safety profile `profile`
-    (hil.safety.profiles). The counters are cleared where the rig stands (its zero offsets);
-    the joint PD moves to a `[start]`. A stand-in process with a control socket (`control`,
+    (hil.safety.profiles). The counters are cleared where the rig stands (its zero offsets),
+    or read against `homing` (a persistent rig homed before: RigIO.keep, with `accel_bias`
+    instead of a new calibration); the pose holder moves from there to the setup's start.
+    A stand-in process with a control socket (`control`,
     hil.standin.SimFaultClock) is told the run's tick 0: its faults count from there."""
     from drivers.connect import open_rig_io, rig_from_connection
     from hil.standin import SimFaultClock
@@ -602,6 +605,7 @@ def free_parts(setup: dict, connection: dict, duration_s: float | None = None,
     rig = rig_from_connection(connection)
     io = open_rig_io(rig, connection, period_s=s.period_s,
                      **safety_profile(profile).cia402_options())
+    io.keep(homing, accel_bias)
     control, board = connection.get("control"), io.board
     next_host_seq = (lambda: board.next_seq) if hasattr(board, "next_seq") else None
     try:

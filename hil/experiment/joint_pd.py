@@ -16,9 +16,11 @@ from hil.control.pd import JointPD, pd_torque_into
 from hil.loop.params import Candidate
 from hil.loop.parts import LoopController, PoseHolder, Status
 from hil.loop.symbols import SymbolTable, arm_joint_names
+from hil.maths.model import ArmModel
 from hil.maths.velocity import BackwardDifference
 from hil.outcome import FaultCode
 
+INTEGRAL_S = 0.25  # s: a settling move's integral time, the PD's settling time
 K_MAX = 1e5  # N m/rad
 B_MAX = 1e4  # N m s/rad
 
@@ -26,7 +28,13 @@ B_MAX = 1e4  # N m s/rad
 class PoseHold(PoseHolder):
     """Joint PD on a pose: `hold_at(q)` holds it, `plan_move(q0, q1, n)` goes there along a
     cosine profile over n ticks first. Its gains are fixed at construction; it never
-    faults."""
+    faults.
+
+    Once a planned move's profile has ended, an integral of the error (time INTEGRAL_S, the
+    PD's settling time, clamped to Table D-1's maximum friction torque) takes the last of
+    what Coulomb friction leaves a PD short of the pose: a start move on a rig whose arms
+    stand where the last run left them, an elbow 0.05 rad short on the stand-in without it.
+    A hold has none: it only damps the arms to rest."""
 
     fault: FaultCode | None = None
     fault_detail = ""
@@ -43,6 +51,9 @@ class PoseHold(PoseHolder):
         self._k0 = 0
         self.tau = np.zeros((2, 2))
         self._scratch = np.zeros((2, 2))
+        self._ki = self.k * (period_s / INTEGRAL_S)  # N m/rad per tick
+        self._integral = np.zeros((2, 2))  # N m
+        self._friction = np.array([ArmModel().f_coulomb] * 2)  # N m, the integral's bound
 
     def register(self, table: SymbolTable):
         self._slot = table.add_array(arm_joint_names("q", "hold."), (2, 2), unit="rad",
@@ -65,15 +76,24 @@ class PoseHold(PoseHolder):
         self.target[...] = q0
         self._n, self._k0 = int(n_ticks), first_tick
         self._vel = BackwardDifference(self.period_s)
+        self._integral[...] = 0.0
 
     def step(self, tick: int, m):
+        settling = False
         if self._n:
             s = min(1.0, (tick - self._k0 + 1) / self._n)
             np.multiply(self._dq, 0.5 - 0.5 * math.cos(math.pi * s), out=self.target)
             self.target += self._q0
+            settling = s >= 1.0
         qd = self._vel.update(m.q, getattr(m, "sample_dt_s", None))
-        return pd_torque_into(self.k, self.b, m.q, qd, self.target, self.tau,
-                              self._scratch), Status.OK
+        tau = pd_torque_into(self.k, self.b, m.q, qd, self.target, self.tau, self._scratch)
+        if settling:
+            np.subtract(self.target, m.q, out=self._scratch)
+            self._scratch *= self._ki
+            self._integral += self._scratch
+            np.clip(self._integral, -self._friction, self._friction, out=self._integral)
+            tau += self._integral
+        return tau, Status.OK
 
 
 class JointPdController(LoopController):

@@ -193,13 +193,16 @@ class RunSession:
     SetupInvalid (field `--profile` or `profile`) for a profile refused, (field `period_s`)
     for a period shorter than the connection's rig sustains (its `min_period_s`), (field
     `--fault`) for a bad fault or faults asked of a connection (the run cannot inject them).
+    `homing` and `accel_bias` (a connection's run): the counters read against a kept homing
+    and the kept biases (hil.experiment.controller.free_parts), so the run starts from where
+    the arm is.
     """
 
     def __init__(self, setup: Setup, out, *, duration_s: float | None = None,
                  connection: dict | None = None, paced: bool = False,
                  sim_args: tuple | None = None, log: Callable[[str], None] | None = None,
                  profile: str | None = None, allow_loose_profile: bool = False,
-                 faults=()):
+                 faults=(), homing: dict | None = None, accel_bias: dict | None = None):
         self.faults = checked_faults(faults)
         if self.faults and connection is not None:
             raise SetupInvalid([("--fault", "a run against a connection cannot inject faults: "
@@ -219,6 +222,7 @@ class RunSession:
         self.duration_s = duration_s
         self.connection = connection
         self.sim_args = None if sim_args is None else tuple(sim_args)
+        self.kept = {"homing": homing, "accel_bias": accel_bias} if connection else {}
         self.mode = "free" if connection is not None or sim_args is not None else "lockstep"
         self.paced = paced or self.mode == "free"
         self._log = log or _logger.info
@@ -392,7 +396,7 @@ class RunSession:
         if connection is not None:
             out.connection.write_text(json.dumps(connection, indent=1))
             factory, ring = "setup.free", LoopConfig.ring_capacity
-            kwargs.update(connection=connection, profile=self.profile.name)
+            kwargs.update(connection=connection, profile=self.profile.name, **self.kept)
         else:
             factory = "setup.lockstep"
             ring = LoopConfig.ring_capacity if self.paced else max(

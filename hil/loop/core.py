@@ -26,11 +26,13 @@ lost beats finishing the motion.
 """
 
 import gc
+import json
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from drivers.rig import ARMS
 from hil.loop import shm
 from hil.loop.commands import LoopCommands
 from hil.loop.estop import W_RAISED, EStopFlag
@@ -83,6 +85,7 @@ class LoopConfig:
     realtime: RealtimeRequest | None = None
     wait_for_start_s: float | None = None  # stay armed until a start command (<= this long)
     calibrate_ticks: int = 200
+    configure_report_path: str | None = None  # where the configure step's report goes, armed
     start_move_s: float = 1.0
     start_settle_s: float = 0.5
     start_tolerance_rad: float = 0.02
@@ -243,8 +246,10 @@ class Loop:
             self._warmup(io.read())
             report["drives"] = {str(k): v for k, v in io.configure().items()}
             self._m = io.start()
+            report["homing"] = io.homing()
             bias = io.calibrate_accelerometers(self.config.calibrate_ticks)
-            report["accel_bias"] = {str(k): float(v) for k, v in bias.items()}
+            report["accel_bias"] = {f"{ARMS[a]}.{'xy'[x]}": float(v)
+                                    for (a, x), v in bias.items()}
             io.enable()
             pose = self.controller.start_pose
             if pose is not None:
@@ -261,6 +266,9 @@ class Loop:
             self._end_preparation()
             return report
         self.state.move(RunState.ARMED, reason="configured")
+        if self.config.configure_report_path:  # for the parent while the loop goes on
+            with open(self.config.configure_report_path, "w") as f:
+                json.dump(report, f)
         return report
 
     def _check_estop(self):

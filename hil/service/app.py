@@ -25,6 +25,7 @@ from hil.service import errors
 from hil.service.console import WEB, mount_console
 from hil.service.estop import router as estop_router
 from hil.service.frames import TicketStore
+from hil.service.rig_api import router as rig_router
 from hil.service.runs import Rig, RunManager, prune
 from hil.service.runs_api import router as runs_router
 from hil.service.security import BODY_LIMIT, Door, TokenBook, default_hosts, is_loopback
@@ -138,6 +139,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
     app.include_router(setups_router)
     app.include_router(runs_router)
     app.include_router(estop_router)
+    app.include_router(rig_router)
     app.include_router(traces_router)
     # Beyond loopback a stream needs a ticket, as a read there needs a token.
     app.include_router(stream_router(service.stream_source, allowed_hosts=config.hosts,

@@ -1,6 +1,7 @@
 """The project's error tree (hil.errors) as JSON responses, mapped once here: SetupInvalid 422
 with the `errors` list of {field, reason} that `hil run --json` prints, NotFound 404, Busy 409
-with the holder, IllegalStateMove 409 with the state and the allowed moves, any other
+with the holder, IllegalStateMove 409 with the state and the allowed moves, RigFailed 409
+with the loop's reason, any other
 HilError 400; a TimeoutError (the loop did not answer a command in time) 504 with its words.
 FastAPI's own refusals of a request (a body or a query that does not fit the
 route's model) become a SetupInvalid in the same words."""
@@ -10,10 +11,18 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
-from hil.errors import Busy, FieldError, HilError, IllegalStateMove, NotFound, SetupInvalid
+from hil.errors import (
+    Busy,
+    FieldError,
+    HilError,
+    IllegalStateMove,
+    NotFound,
+    RigFailed,
+    SetupInvalid,
+)
 
 STATUS = ((SetupInvalid, 422), (NotFound, 404), (Busy, 409), (IllegalStateMove, 409),
-          (HilError, 400))
+          (RigFailed, 409), (HilError, 400))
 
 
 def status_of(exc: HilError) -> int:

@@ -26,6 +26,7 @@ from hil.loop.states import TRANSITIONS
 from hil.outcome import RunState
 from hil.safety.profiles import DEFAULTS, PROFILE_NAMES, PROFILES
 from hil.service.estop import EStopLatch, stop_session
+from hil.service.rig import RigOperations
 from hil.service.store import METRIC_KEYS, Store, utc_now
 from hil.standin import SimProcess
 
@@ -125,6 +126,7 @@ class RunManager:
         self._lock = threading.Lock()
         self.active: ActiveRun | None = None
         self.estop_latch = EStopLatch(self.runs_dir.parent if estop_dir is None else estop_dir)
+        self.rig_ops = RigOperations(rig, self.runs_dir.parent / "rig", self.estop_latch)
 
     # -- start ------------------------------------------------------------------------------
     def check_profile(self, name: str | None, field: str):
@@ -159,8 +161,16 @@ class RunManager:
                 raise Busy(f"run {current.id} goes ({state}): one run at a time on the rig",
                            holder={**self.store.run(current.id, record=False),
                                    "run": current.id, "state": state})
-            if self.rig.kind != "lockstep":  # someone else's run on the same rig: refused now
-                claim_connection(self.rig.connection).release()
+            # The warm rig session gives the rig over (the run reads the counters against
+            # the kept homing: IllegalStateMove `unhomed` without one), then someone else's
+            # run on the same rig is refused now.
+            kept = self.rig_ops.hand_over()
+            try:
+                if self.rig.kind != "lockstep":
+                    claim_connection(self.rig.connection).release()
+            except Busy:
+                self.rig_ops.run_ended()
+                raise
             profile = request.profile or setup.profile or self.rig.default_profile
             free = self.rig.kind != "lockstep"
             run_id = self.store.add_run(
@@ -175,10 +185,13 @@ class RunManager:
                 session = RunSession(setup, out, duration_s=request.duration_s,
                                      connection=self.rig.connection, paced=request.paced,
                                      profile=profile, allow_loose_profile=True,
-                                     log=lambda m, i=run_id: _logger.info("run %s: %s", i, m))
+                                     log=lambda m, i=run_id: _logger.info("run %s: %s", i, m),
+                                     **kept)
             except SetupInvalid as exc:
                 self.store.delete_run(run_id)
+                self.rig_ops.run_ended()
                 raise exc from None
+            self.rig_ops.run_holds = run_id
             active = ActiveRun(run_id, session)
             active.thread = threading.Thread(target=self._go, args=(active,),
                                              name=f"hil-run-{run_id}", daemon=True)
@@ -219,6 +232,7 @@ class RunManager:
             with active.lock:
                 active.finishing = True
             session.close()
+            self.rig_ops.run_ended()
             if self.on_end is not None:
                 with contextlib.suppress(Exception):
                     self.on_end()
@@ -236,6 +250,9 @@ class RunManager:
             latch = self.estop_latch.latch(who)
             active = self.active
         reached = None
+        if self.rig_ops.estop():
+            _logger.warning("e-stop by %s (%s): the rig session's flag raised", who.get("name"),
+                            who.get("client"))
         if active is not None and not active.ended:
             reached = stop_session(active.session, lambda: active.ended)
             _logger.warning("e-stop by %s (%s): run %s %s", who.get("name"), who.get("client"),
@@ -341,7 +358,9 @@ class RunManager:
                 out.path.rmdir()
 
     def close(self, timeout_s: float = 60.0):
-        """Stop the active run (stopped by `service`) and wait for its record."""
+        """Stop the rig session and the active run (stopped by `service`) and wait for its
+        record."""
+        self.rig_ops.close()
         active = self.active
         if active is not None and not active.ended:
             # taken by the run's thread: sent once the loop can take it (one still

@@ -105,6 +105,12 @@ def _demo(base: str, token: str, server: uvicorn.Server):
         if got.status_code != 201:
             _say(f"the demo setup was refused: {got.text}")
             return
+        if http.get("/api/health").json().get("rig") == "sim":
+            # the stand-in process powers up at its home pose: homed where it stands (a real
+            # rig is homed by its operator, with the arms at their marks)
+            homed = http.post("/api/rig/home", timeout=200)
+            _say("homed the stand-in at its power-up pose" if homed.status_code == 200
+                 else f"homing the stand-in was refused: {homed.text}")
         run = http.post("/api/runs", json={"setup": DEMO_NAME, "paced": True})
     if run.status_code != 201:
         _say(f"the demo run was refused: {run.text}")

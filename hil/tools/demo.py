@@ -18,7 +18,7 @@ from hil.loop.symbols import arm_joint_names
 from hil.maths.model import ArmModel
 
 # The loop's configure report names each accelerometer by its (arm, axis) key.
-ACCEL_LABELS = {str((a, x)): f"{'LR'[a]}{'xy'[x]}" for a in range(2) for x in range(2)}
+ACCEL_LABELS = {f"{arm}.{x}": f"{arm[0].upper()}{x}" for arm in ("left", "right") for x in "xy"}
 
 
 @dataclass
