@@ -4,98 +4,23 @@ started from the page streams into the plot (read from the plot's own data and c
 the run's trace file), stop and the e-stop key end the run, a note holding HTML stays text.
 `/docs` loads clean too (the service's own acceptance).
 
-Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
+The shared fixtures and helpers: tests/console_browser.py."""
 
 import csv
 import time
 from pathlib import Path
 
+import console_browser as cb
 import numpy as np
 import pytest
-from playwright.sync_api import sync_playwright
-from service_process import ROOT, Service
+from console_browser import LIVE, PAGE_WAIT_S, VIEWPORT, open_console, start_from_page, wait_js
+from service_process import Service
 from starlette.testclient import TestClient
 
 from hil.loop.trace_file import load_trace
 from hil.service.app import ServiceConfig, create_app
 
-CHROMIUM = Path("/usr/bin/chromium")
-SETUP = ROOT / "examples" / "three-part-straight-line.toml"
-TOML = {"content-type": "application/toml"}
-VIEWPORT = {"width": 1280, "height": 720}
-PAGE_WAIT_S = 30.0
-LIVE = ("idle", "configuring", "armed", "running", "held", "stopping")
-
-
-@pytest.fixture(scope="module")
-def service(tmp_path_factory):
-    svc = Service(tmp_path_factory.mktemp("console") / "data", "--rig", "lockstep")
-    got = svc.http.post("/api/setups", params={"name": "line"}, content=SETUP.read_bytes(),
-                        headers={**svc.auth, **TOML})
-    assert got.status_code == 201, got.text
-    # the first symbol table in a fresh tree compiles the loop's kernels: here, not in a page
-    assert svc.http.get("/api/setups/line/symbols", timeout=300).status_code == 200
-    yield svc
-    assert not svc.kill(), "children of hil serve outlived it"
-
-
-@pytest.fixture(scope="module")
-def browser():
-    assert CHROMIUM.is_file(), "no /usr/bin/chromium: apt-get install chromium (tests/run.sh)"
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def page(browser, service, tmp_path):
-    """A fresh tab (its own sessionStorage) at 1280 x 720; the test fails on any error the
-    browser's console showed. A screenshot of the end goes to the test's folder."""
-    context = browser.new_context(viewport=VIEWPORT)
-    tab = context.new_page()
-    errors = []
-    tab.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    tab.on("pageerror", lambda e: errors.append(f"uncaught: {e}"))
-    yield tab
-    tab.screenshot(path=str(tmp_path / "end.png"))
-    context.close()
-    active = service.http.get("/api/health").json()["run"]
-    if active is not None:  # leave the rig free for the next test
-        service.http.post(f"/api/runs/{active}/stop", headers=service.auth)
-        service.wait_run(active, ("done", "stopped", "faulted", "interrupted", "invalid"))
-    assert not errors, f"browser console errors: {errors}"
-
-
-def wait_js(tab, expression: str, timeout_s: float = PAGE_WAIT_S):
-    """Poll `expression` in the page until it is truthy; its value. (Playwright's own
-    wait_for_function evaluates strings, which the page's CSP forbids.)"""
-    end = time.monotonic() + timeout_s
-    while True:
-        value = tab.evaluate(expression)
-        if value:
-            return value
-        assert time.monotonic() < end, f"still false after {timeout_s} s: {expression}"
-        time.sleep(0.05)
-
-
-def open_console(tab, service, token: bool = True):
-    response = tab.goto(service.url + "/")
-    assert response.status == 200
-    if token:
-        tab.fill("#token", service.token)
-    wait_js(tab, "window.hilConsole && window.hilConsole.linkUp "
-                 "&& window.hilConsole.plots.length > 0")
-    return response
-
-
-def start_from_page(tab, service, duration_s: float) -> int:
-    tab.fill("#duration", str(duration_s))
-    tab.click("#start")
-    run_id = wait_js(tab, "window.hilConsole.run && window.hilConsole.run.id")
-    assert service.http.get(f"/api/runs/{run_id}").json()["state"] in LIVE
-    return run_id
-
+browser, page, service = cb.browser, cb.page, cb.service  # the shared fixtures
 
 def test_page_loads_clean_with_its_csp(page, service):
     response = open_console(page, service, token=False)
