@@ -18,6 +18,8 @@ TIERS = {
     "test_drivers.py": "unit",
     "test_export.py": "cli",
     "test_console.py": "cli",
+    "test_console_runs.py": "cli",
+    "test_console_setup.py": "cli",
     "test_ekf.py": "unit",
     "test_filters.py": "unit",
     "test_stalls.py": "unit",

@@ -4,6 +4,7 @@
 // user wrote (notes, names, fault details, the service's messages) goes in as textContent.
 
 import * as api from "./api.js";
+import { Overlay } from "./overlay.js";
 import { TracePlot } from "./plots.js";
 import { openStream } from "./stream.js";
 import { XY_CHANNELS, XYView } from "./xy.js";
@@ -17,6 +18,7 @@ const ENDED = new Set(["done", "stopped", "faulted", "interrupted", "invalid"]);
 const hc = {
   estopKey: ESTOP_KEY, linkUp: false, health: null, setup: null, symbols: [], ticked: new Set(),
   plots: [], xy: new XYView($("xy")), run: null, paused: false,
+  overlay: new Overlay($("overlay-xy"), $("overlay-plot"), $("overlay-legend")),
   stream: { state: "none", samples: 0, lost: 0, end: null, channels: [] },
 };
 window.hilConsole = hc;  // the page's state, for the lab's own scripts and the tests
@@ -100,18 +102,27 @@ async function chooseSetup(name) {
   hc.xy.setSetup(hc.setup);
   hc.xy.draw();
   renderSymbols();
-  const params = $("param");
-  params.replaceChildren();
-  for (const s of hc.symbols.filter((x) => x.writable)) {
-    const option = document.createElement("option");
-    option.value = s.name;
-    option.textContent = s.unit ? `${s.name} (${s.unit})` : s.name;
-    params.append(option);
-  }
+  fillSymbols($("param"), hc.symbols.filter((x) => x.writable));
+  fillSymbols($("overlay-signal"), hc.symbols, "none");
   if (!hc.plots.length) {
     const found = DEFAULT_PLOT.filter((n) => hc.symbols.some((s) => s.name === n));
     if (found.length) addPlot(found);
   }
+}
+
+// A <select> of symbols, keeping its choice when the new table has it; `none`: a first
+// option meaning no symbol.
+function fillSymbols(select, symbols, none = "") {
+  const was = select.value;
+  select.replaceChildren();
+  const options = symbols.map((s) => [s.name, s.unit ? `${s.name} (${s.unit})` : s.name]);
+  for (const [value, label] of none ? [["", none], ...options] : options) {
+    const option = document.createElement("option");
+    option.value = value;
+    option.textContent = label;
+    select.append(option);
+  }
+  if (symbols.some((s) => s.name === was)) select.value = was;
 }
 
 function unitOf(name) {
@@ -422,6 +433,7 @@ async function loadRuns() {
       files.append(button);
     }
     tr.dataset.run = String(run.id);
+    tr.prepend(hc.overlay.cell(run, show));
     tr.append(files);
     return tr;
   });
@@ -443,6 +455,19 @@ $("token").addEventListener("input", () => api.setToken($("token").value.trim())
 // bound beyond loopback, reads need the token too: read again once one is given
 $("token").addEventListener("change", () => { loadSetups(); loadRuns(); });
 $("refresh-runs").addEventListener("click", loadRuns);
+$("overlay-show").addEventListener("click", async () => {
+  if (!hc.overlay.chosen.size) {
+    show("tick one or more finished runs in the history first");
+    return;
+  }
+  try {
+    await hc.overlay.show($("overlay-signal").value);
+    show(`overlay of ${hc.overlay.data.legend.join("; ")}`);
+  } catch (e) {
+    show(`overlay: ${e.message}`);
+  }
+});
+$("overlay-clear").addEventListener("click", () => { hc.overlay.clear(); loadRuns(); });
 $("setup").addEventListener("change", () => chooseSetup($("setup").value));
 $("search").addEventListener("input", renderSymbols);
 $("add-plot").addEventListener("click", () => addPlot([...hc.ticked]));
@@ -459,6 +484,7 @@ $("save-notes").addEventListener("click", saveNotes);
 $("apply").addEventListener("click", applyParam);
 window.addEventListener("resize", () => {
   hc.plots.forEach((p) => p.resize($("plots").clientWidth));
+  hc.overlay.resize();
 });
 
 api.watchHealth(onHealth);
