@@ -5,6 +5,7 @@ helpers. Each test module imports the fixtures it uses (module-scoped: one servi
 
 Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
 
+import re
 import time
 from pathlib import Path
 
@@ -19,6 +20,22 @@ VIEWPORT = {"width": 1280, "height": 720}
 PAGE_WAIT_S = 30.0
 LIVE = ("idle", "configuring", "armed", "running", "held", "stopping")
 ENDED = ("done", "stopped", "faulted", "interrupted", "invalid")
+# Chromium logs every HTTP answer >= 400 to the console as an error, a refusal the page asked
+# for and shows included: a test names those it provokes (allow_refusals), any other fails it.
+REFUSED = re.compile(r"Failed to load resource: the server responded with a status of (\d+)")
+_allowed: dict[int, list[tuple[int, str]]] = {}
+
+
+def allow_refusals(tab, status: int, path: str):
+    """The page will be refused with `status` on a URL holding `path`: not a console error."""
+    _allowed.setdefault(id(tab), []).append((status, path))
+
+
+def _unexpected(tab, message) -> bool:
+    got = REFUSED.match(message.text)
+    url = (message.location or {}).get("url", "")
+    return not (got and any(int(got[1]) == status and path in url
+                            for status, path in _allowed.get(id(tab), ())))
 
 
 @pytest.fixture(scope="module")
@@ -49,11 +66,13 @@ def page(browser, service, tmp_path):
     context = browser.new_context(viewport=VIEWPORT)
     tab = context.new_page()
     errors = []
-    tab.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    tab.on("console", lambda m: errors.append(m.text)
+           if m.type == "error" and _unexpected(tab, m) else None)
     tab.on("pageerror", lambda e: errors.append(f"uncaught: {e}"))
     yield tab
     tab.screenshot(path=str(tmp_path / "end.png"), full_page=True)
     context.close()
+    _allowed.pop(id(tab), None)
     active = service.http.get("/api/health").json()["run"]
     if active is not None:  # leave the rig free for the next test
         service.http.post(f"/api/runs/{active}/stop", headers=service.auth)

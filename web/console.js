@@ -6,6 +6,7 @@
 import * as api from "./api.js";
 import { Overlay } from "./overlay.js";
 import { TracePlot } from "./plots.js";
+import { setupEditor } from "./setup_form.js";
 import { openStream } from "./stream.js";
 import { XY_CHANNELS, XYView } from "./xy.js";
 
@@ -69,7 +70,7 @@ function onHealth(up, health) {
 }
 
 // -- setups and symbols -----------------------------------------------------------------
-async function loadSetups() {
+async function loadSetups(keep = $("setup").value) {
   const select = $("setup");
   let setups;
   try {
@@ -85,6 +86,7 @@ async function loadSetups() {
     option.textContent = s.setup_name ? `${s.name} (${s.setup_name})` : s.name;
     select.append(option);
   }
+  if (setups.some((s) => s.name === keep)) select.value = keep;
   if (!setups.length) show("no setups stored yet: POST /api/setups (docs/service.md)");
   else await chooseSetup(select.value);
 }
@@ -99,6 +101,7 @@ async function chooseSetup(name) {
     show(`setup ${name}: ${e.message}`);
     return;
   }
+  if (hc.editor) hc.editor.load(name, hc.setup);
   hc.xy.setSetup(hc.setup);
   hc.xy.draw();
   renderSymbols();
@@ -490,5 +493,8 @@ window.addEventListener("resize", () => {
 api.watchHealth(onHealth);
 setInterval(pollRun, POLL_MS);
 requestAnimationFrame(frame);
-loadSetups();
 loadRuns();
+setupEditor(api, { root: $("setup-form"), nameInput: $("setup-save-name"), save: $("setup-save"),
+                   revert: $("setup-revert") }, show, (name) => loadSetups(name))
+  .then((editor) => { hc.editor = editor; }, (e) => show(`the setup form: ${e.message}`))
+  .finally(() => loadSetups());
