@@ -45,14 +45,20 @@ def test_page_loads_clean_with_its_csp(page, service):
 
 def test_keyboard_reaches_every_control_and_both_sizes_render(page, service, tmp_path):
     open_console(page, service, token=False)
+    page.wait_for_selector('#setup-form [data-path="controller.K"]')  # the setup's form
     controls = page.evaluate("""() => [...document.querySelectorAll(
-        'button, input, select')].map((e) => e.id || e.value)""")
+        'button, input, select, textarea')].map((e) => e.id || e.value)""")
     reached = []
     for _ in range(len(controls) + 5):
         page.keyboard.press("Tab")
         reached.append(page.evaluate("document.activeElement.id || document.activeElement.value"))
     assert set(controls) <= set(reached), sorted(set(controls) - set(reached))
     assert reached[0] == "estop"  # the first stop of the tab order
+    # the sections in the page's order: the run (a parameter group inside it), the traces,
+    # the trigger, the history with its overlay, the setup's form
+    order = ["start", "param", "group-apply", "notes", "search", "cap-symbol", "cap-arm",
+             "refresh-runs", "overlay-show", "setup-save", "setup.controller.K"]
+    assert [reached.index(c) for c in order] == sorted(reached.index(c) for c in order)
     for width, height in ((1280, 720), (1920, 1080)):
         page.set_viewport_size({"width": width, "height": height})
         box = page.locator("#estop").bounding_box()

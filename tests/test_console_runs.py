@@ -9,7 +9,7 @@ from pathlib import Path
 
 import console_browser as cb
 import numpy as np
-from console_browser import VIEWPORT, open_console, start_from_page, wait_js
+from console_browser import VIEWPORT, allow_refusals, open_console, start_from_page, wait_js
 
 from hil.loop.trace_file import load_trace
 
@@ -101,3 +101,102 @@ def test_an_overlay_of_two_runs_and_a_seventh_refused(page, service, tmp_path):
     wait_js(page, "document.getElementById('message').textContent.includes('at most 6 runs')")
     assert not page.is_checked(f"#overlay-pick-{more[4]['id']}")
     assert page.evaluate("window.hilConsole.overlay.chosen.size") == 6
+
+
+def group_of(page, values: dict):
+    for name, value in values.items():
+        page.select_option("#group-param", name)
+        page.fill("#group-value", str(value))
+        page.click("#group-add")
+
+
+def message(page) -> str:
+    return page.locator("#message").text_content()
+
+
+def test_gains_changed_as_a_group_change_at_one_tick(page, service):
+    allow_refusals(page, 422, "/params")
+    open_console(page, service)
+    run_id = start_from_page(page, service, 6.0)
+    wait_js(page, "window.hilConsole.run.state === 'running' && window.hilConsole.run.tick > 50",
+            timeout_s=90)
+    # one off-diagonal entry alone would make K unsymmetric: the loop refuses the group, and
+    # the page shows the loop's own reason
+    group_of(page, {"ctrl.K_xy": 100})
+    page.click("#group-apply")
+    wait_js(page, "document.getElementById('message').textContent.startsWith('group refused')")
+    refused = service.http.post(f"/api/runs/{run_id}/params", headers=service.auth,
+                                json={"values": {"ctrl.K_xy": 100}})
+    assert refused.status_code == 422
+    assert refused.json()["errors"][0]["reason"] in message(page)
+    page.click("text=Remove ctrl.K_xy")
+    # two gains at a tick given, then two dampings ramped from the next tick
+    at = page.evaluate("window.hilConsole.run.tick") + 2000  # the page's steps take a while
+    group_of(page, {"ctrl.K_xx": 900, "ctrl.K_yy": 800})
+    page.fill("#group-tick", str(at))
+    page.click("#group-apply")
+    wait_js(page, f"document.getElementById('message').textContent"
+                  f".startsWith('group applied at tick {at}')")
+    for name in ("ctrl.K_xx", "ctrl.K_yy"):
+        page.click(f"text=Remove {name}")
+    group_of(page, {"ctrl.B_xx": 400, "ctrl.B_yy": 420})
+    page.fill("#group-tick", "")
+    page.fill("#group-ramp", "100")
+    page.click("#group-apply")
+    wait_js(page, "document.getElementById('message').textContent"
+                  ".startsWith('group applied at tick')")
+    ramp_at = page.evaluate("window.hilConsole.group.last.at_tick")
+    run = service.wait_run(run_id, ("done",))
+    trace = load_trace(str(Path(run["run_dir"]) / "trace.htr"))
+    setup = service.http.get("/api/setups/line").json()["setup"]["controller"]
+
+    def first_tick(name, value):
+        return int(trace.ticks[np.flatnonzero(trace[name] == value)[0]])
+
+    assert first_tick("ctrl.K_xx", 900) == first_tick("ctrl.K_yy", 800) == at
+    row = int(np.searchsorted(trace.ticks, at))
+    assert trace["ctrl.K_xx"][row - 1] == trace["ctrl.K_yy"][row - 1] == setup["K"]
+    # the ramp: both move from the tick it applied at and reach their targets together
+    end = first_tick("ctrl.B_xx", 400)
+    assert end == first_tick("ctrl.B_yy", 420) == ramp_at + 99
+    start = int(np.searchsorted(trace.ticks, ramp_at))
+    for name in ("ctrl.B_xx", "ctrl.B_yy"):
+        moving = trace[name][start - 1:start + 100]
+        assert moving[0] == setup["B"] and np.all(np.diff(moving) > 0)
+
+
+def test_a_single_capture_armed_during_a_run(page, service):
+    # the service answers 404 until the loop has completed a capture (docs/service.md); the
+    # page asks until it has one
+    allow_refusals(page, 404, "/captures/latest")
+    open_console(page, service)
+    page.select_option("#cap-symbol", "left.x")
+    page.select_option("#cap-kind", "rising")
+    page.fill("#cap-level", "-0.2")  # the left arm's way back passes it (the setup's phases)
+    page.fill("#cap-points", "400")
+    page.fill("#cap-pre", "0.25")
+    page.fill("#cap-decimation", "2")
+    page.fill("#cap-channels", "left.x, left.y")
+    run_id = start_from_page(page, service, 3.0)
+    wait_js(page, "window.hilConsole.run.state === 'running'", timeout_s=90)
+    page.click("#cap-arm")
+    wait_js(page, "document.getElementById('cap-state').textContent.startsWith('armed')")
+    capture = wait_js(page, "window.hilConsole.captures.latest", timeout_s=60)
+    drawn = page.evaluate("window.hilConsole.captures.plot.data")
+    run = service.wait_run(run_id, ("done",))
+    trace = load_trace(str(Path(run["run_dir"]) / "trace.htr"))
+    ticks = np.array(capture["ticks"], dtype=np.int64)
+    k = capture["trigger_tick"]
+    assert len(ticks) == 400 and capture["decimation"] == 2 and not capture["forced"]
+    assert ticks[capture["trigger_index"]] == k and capture["trigger_index"] == 100
+    assert set(np.diff(ticks)) == {2}
+    # the trigger tick is where the trace's left.x first rises through the level
+    row = int(np.searchsorted(trace.ticks, k))
+    assert trace["left.x"][row - 1] < -0.2 <= trace["left.x"][row]
+    rows = np.searchsorted(trace.ticks, ticks)
+    for name in ("left.x", "left.y"):
+        np.testing.assert_array_equal(capture["samples"][name], trace[name][rows])
+    # its own plot: time from the trigger tick, the captured values
+    np.testing.assert_allclose(drawn[0], trace["t"][rows] - trace["t"][row], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(drawn[1], capture["samples"]["left.x"])
+    assert page.locator("#cap-state").text_content().startswith(f"captured: trigger at tick {k}")

@@ -4,7 +4,10 @@
 // user wrote (notes, names, fault details, the service's messages) goes in as textContent.
 
 import * as api from "./api.js";
+import { Captures } from "./captures.js";
+import { runRow } from "./history.js";
 import { Overlay } from "./overlay.js";
+import { ParamGroup } from "./params.js";
 import { TracePlot } from "./plots.js";
 import { setupEditor } from "./setup_form.js";
 import { openStream } from "./stream.js";
@@ -22,6 +25,16 @@ const hc = {
   overlay: new Overlay($("overlay-xy"), $("overlay-plot"), $("overlay-legend")),
   stream: { state: "none", samples: 0, lost: 0, end: null, channels: [] },
 };
+hc.group = new ParamGroup({
+  param: $("group-param"), value: $("group-value"), add: $("group-add"), list: $("group-list"),
+  tick: $("group-tick"), ramp: $("group-ramp"), apply: $("group-apply"),
+}, show, () => hc.run);
+hc.captures = new Captures({
+  symbol: $("cap-symbol"), kind: $("cap-kind"), level: $("cap-level"), mode: $("cap-mode"),
+  points: $("cap-points"), pre: $("cap-pre"), decimation: $("cap-decimation"),
+  channels: $("cap-channels"), arm: $("cap-arm"), state: $("cap-state"),
+  plot: $("capture-plot"),
+}, show, () => hc.run);
 window.hilConsole = hc;  // the page's state, for the lab's own scripts and the tests
 
 function show(text) {
@@ -106,6 +119,8 @@ async function chooseSetup(name) {
   hc.xy.draw();
   renderSymbols();
   fillSymbols($("param"), hc.symbols.filter((x) => x.writable));
+  hc.group.setSymbols(hc.symbols.filter((x) => x.writable));
+  hc.captures.setSymbols(hc.symbols);
   fillSymbols($("overlay-signal"), hc.symbols, "none");
   if (!hc.plots.length) {
     const found = DEFAULT_PLOT.filter((n) => hc.symbols.some((s) => s.name === n));
@@ -380,32 +395,7 @@ async function saveNotes() {
   }
 }
 
-// What a run's row offers to download: the exports (docs/service.md), the figure, the trace.
-const DOWNLOADS = [["csv", "trace.csv"], ["txt", "trace.txt"], ["mat", "trace.mat"],
-                   ["h5", "trace.h5"], ["mcap", "trace.mcap"], ["mf4", "trace.mf4"],
-                   ["png", "figure.png"], ["svg", "figure.svg"], ["htr", "files/trace.htr"]];
-
-// A download through fetch, so the tab's token goes with it (a link cannot carry it).
-async function download(runId, file) {
-  try {
-    const headers = api.token() ? { authorization: `Bearer ${api.token()}` } : {};
-    const response = await fetch(`/api/runs/${runId}/${file}`, { headers, cache: "no-store" });
-    if (!response.ok) throw new Error(`HTTP ${response.status}`);
-    const url = URL.createObjectURL(await response.blob());
-    const a = document.createElement("a");
-    a.href = url;
-    a.download = `run-${runId}-${file.split("/").pop()}`;
-    document.body.append(a);
-    a.click();
-    a.remove();
-    setTimeout(() => URL.revokeObjectURL(url), 60000);
-    show(`run ${runId}: ${a.download}`);
-  } catch (e) {
-    show(`run ${runId} ${file}: ${e.message}`);
-  }
-}
-
-// The history, newest first (GET /api/runs): every cell is text, the notes included.
+// The history, newest first (GET /api/runs; web/history.js draws its rows).
 async function loadRuns() {
   let page;
   try {
@@ -414,33 +404,7 @@ async function loadRuns() {
     show(`runs: ${e.message}`);
     return;
   }
-  const rows = page.runs.map((run) => {
-    const tr = document.createElement("tr");
-    const cells = [run.id, run.setup_name, run.state, (run.created_utc || "").slice(0, 19),
-                   run.fault ? `${run.fault} ${run.fault_detail || ""}` : "", run.started_by,
-                   run.notes];
-    cells.forEach((value, i) => {
-      const td = document.createElement("td");
-      td.textContent = value === null || value === undefined ? "" : String(value);
-      if (i === cells.length - 1) td.className = "notes";
-      tr.append(td);
-    });
-    const files = document.createElement("td");
-    for (const [label, file] of DOWNLOADS) {
-      const button = document.createElement("button");
-      button.type = "button";
-      button.className = "file";
-      button.dataset.file = file;
-      button.textContent = label;
-      button.addEventListener("click", () => download(run.id, file));
-      files.append(button);
-    }
-    tr.dataset.run = String(run.id);
-    tr.prepend(hc.overlay.cell(run, show));
-    tr.append(files);
-    return tr;
-  });
-  $("runs").replaceChildren(...rows);
+  $("runs").replaceChildren(...page.runs.map((run) => runRow(run, hc.overlay, show)));
 }
 
 // -- wiring -------------------------------------------------------------------------------
