@@ -407,6 +407,20 @@ async function loadRuns() {
   $("runs").replaceChildren(...page.runs.map((run) => runRow(run, hc.overlay, show)));
 }
 
+// The setup's form needs the setup's schema, which beyond loopback needs the token too: made
+// at the start and, when that failed, once a token is given.
+async function makeEditor() {
+  if (hc.editor) return;
+  try {
+    hc.editor = await setupEditor(api, {
+      root: $("setup-form"), nameInput: $("setup-save-name"), save: $("setup-save"),
+      revert: $("setup-revert"),
+    }, show, (name) => loadSetups(name));
+  } catch (e) {
+    show(`the setup form: ${e.message}`);
+  }
+}
+
 // -- wiring -------------------------------------------------------------------------------
 // Capture phase on window: the key reaches this before any field, the focus anywhere.
 window.addEventListener("keydown", (event) => {
@@ -420,7 +434,11 @@ $("estop-reset").addEventListener("click", estopReset);
 $("token").value = api.token();
 $("token").addEventListener("input", () => api.setToken($("token").value.trim()));
 // bound beyond loopback, reads need the token too: read again once one is given
-$("token").addEventListener("change", () => { loadSetups(); loadRuns(); });
+$("token").addEventListener("change", async () => {
+  await makeEditor();
+  loadSetups();
+  loadRuns();
+});
 $("refresh-runs").addEventListener("click", loadRuns);
 $("overlay-show").addEventListener("click", async () => {
   if (!hc.overlay.chosen.size) {
@@ -458,7 +476,4 @@ api.watchHealth(onHealth);
 setInterval(pollRun, POLL_MS);
 requestAnimationFrame(frame);
 loadRuns();
-setupEditor(api, { root: $("setup-form"), nameInput: $("setup-save-name"), save: $("setup-save"),
-                   revert: $("setup-revert") }, show, (name) => loadSetups(name))
-  .then((editor) => { hc.editor = editor; }, (e) => show(`the setup form: ${e.message}`))
-  .finally(() => loadSetups());
+makeEditor().finally(() => loadSetups());
