@@ -108,3 +108,17 @@ def start_from_page(tab, service, duration_s: float) -> int:
     run_id = wait_js(tab, "window.hilConsole.run && window.hilConsole.run.id")
     assert service.http.get(f"/api/runs/{run_id}").json()["state"] in LIVE
     return run_id
+
+
+SIZES = ((1280, 720), (1920, 1080))  # a laptop, a projector
+
+
+def screenshots(tab, folder: Path, name: str, selector: str):
+    """`selector` in view at both sizes, saved as NAME-WxH.png in `folder`; the page needs no
+    sideways scrolling at either."""
+    for width, height in SIZES:
+        tab.set_viewport_size({"width": width, "height": height})
+        tab.locator(selector).scroll_into_view_if_needed()
+        assert tab.evaluate("document.documentElement.scrollWidth") <= width, (name, width)
+        tab.screenshot(path=str(folder / f"{name}-{width}x{height}.png"))
+    tab.set_viewport_size(VIEWPORT)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import console_browser as cb
 import numpy as np
-from console_browser import VIEWPORT, allow_refusals, open_console, start_from_page, wait_js
+from console_browser import allow_refusals, open_console, screenshots, start_from_page, wait_js
 
 from hil.loop.trace_file import load_trace
 
@@ -86,11 +86,7 @@ def test_an_overlay_of_two_runs_and_a_seventh_refused(page, service, tmp_path):
     assert labels[1:] == [f"a: {SIGNAL}", f"b: {SIGNAL}"]
     assert page.locator("#overlay-legend li").all_text_contents() == [
         f"a: run {a['id']} (line, done)", f"b: run {b['id']} (line, done)"]
-    for width, height in ((1280, 720), (1920, 1080)):
-        page.set_viewport_size({"width": width, "height": height})
-        page.locator("#overlay-xy").scroll_into_view_if_needed()
-        page.screenshot(path=str(tmp_path / f"overlay-{width}x{height}.png"))
-    page.set_viewport_size(VIEWPORT)
+    screenshots(page, tmp_path, "overlay", "#overlay-xy")
     # six on one figure at most: the seventh box ticked is refused with a message
     more = [finished_run(service, 0.3) for _ in range(5)]
     page.click("#refresh-runs")
@@ -114,7 +110,7 @@ def message(page) -> str:
     return page.locator("#message").text_content()
 
 
-def test_gains_changed_as_a_group_change_at_one_tick(page, service):
+def test_gains_changed_as_a_group_change_at_one_tick(page, service, tmp_path):
     allow_refusals(page, 422, "/params")
     open_console(page, service)
     run_id = start_from_page(page, service, 6.0)
@@ -146,6 +142,7 @@ def test_gains_changed_as_a_group_change_at_one_tick(page, service):
     wait_js(page, "document.getElementById('message').textContent"
                   ".startsWith('group applied at tick')")
     ramp_at = page.evaluate("window.hilConsole.group.last.at_tick")
+    screenshots(page, tmp_path, "group", "#group-apply")
     run = service.wait_run(run_id, ("done",))
     trace = load_trace(str(Path(run["run_dir"]) / "trace.htr"))
     setup = service.http.get("/api/setups/line").json()["setup"]["controller"]
@@ -165,7 +162,7 @@ def test_gains_changed_as_a_group_change_at_one_tick(page, service):
         assert moving[0] == setup["B"] and np.all(np.diff(moving) > 0)
 
 
-def test_a_single_capture_armed_during_a_run(page, service):
+def test_a_single_capture_armed_during_a_run(page, service, tmp_path):
     # the service answers 404 until the loop has completed a capture (docs/service.md); the
     # page asks until it has one
     allow_refusals(page, 404, "/captures/latest")
@@ -200,3 +197,4 @@ def test_a_single_capture_armed_during_a_run(page, service):
     np.testing.assert_allclose(drawn[0], trace["t"][rows] - trace["t"][row], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(drawn[1], capture["samples"]["left.x"])
     assert page.locator("#cap-state").text_content().startswith(f"captured: trigger at tick {k}")
+    screenshots(page, tmp_path, "capture", "#capture-plot")

@@ -5,7 +5,7 @@ service's refusals (a shape error, a nested matrix, a target out of reach) show 
 fields. Fixtures and helpers: tests/console_browser.py."""
 
 import console_browser as cb
-from console_browser import allow_refusals, open_console, wait_js
+from console_browser import allow_refusals, open_console, screenshots, wait_js
 
 browser, page, service = cb.browser, cb.page, cb.service  # the shared fixtures
 SWITCHES = "#setup-form legend input[type=checkbox]:not(:checked)"
@@ -91,7 +91,7 @@ def test_the_form_saved_unchanged_is_the_same_setup(page, service):
     wait_js(page, "document.getElementById('setup').value === 'line-copy'")
 
 
-def test_refusals_show_at_their_fields(page, service):
+def test_refusals_show_at_their_fields(page, service, tmp_path):
     open_form(page, service)
     allow_refusals(page, 422, "/api/setups/line-edited")
     page.fill("#setup-save-name", "line-edited")
@@ -120,4 +120,5 @@ def test_refusals_show_at_their_fields(page, service):
     page.click("#setup-save")
     assert "Nyquist" in error_at(page, "observer.filter_hz")
     assert "observer.filter_hz" in page.locator("#message").text_content()
+    screenshots(page, tmp_path, "setup-form", '#setup-form [data-path="observer.filter_hz"]')
     assert service.http.get("/api/setups/line-edited").status_code == 404
