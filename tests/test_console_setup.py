@@ -5,7 +5,9 @@ service's refusals (a shape error, a nested matrix, a target out of reach) show 
 fields. Fixtures and helpers: tests/console_browser.py."""
 
 import console_browser as cb
-from console_browser import allow_refusals, open_console, screenshots, wait_js
+import pytest
+from console_browser import TOML, allow_refusals, open_console, screenshots, wait_js
+from service_process import ROOT
 
 browser, page, service = cb.browser, cb.page, cb.service  # the shared fixtures
 SWITCHES = "#setup-form legend input[type=checkbox]:not(:checked)"
@@ -79,16 +81,25 @@ def test_every_leaf_of_the_schema_has_a_control(page, service):
         == "period_s (s)"
 
 
-def test_the_form_saved_unchanged_is_the_same_setup(page, service):
+@pytest.mark.parametrize("example", ["three-part-straight-line", "obstacle-avoidance",
+                                     "dual-arm-string"])
+def test_the_form_saved_unchanged_is_the_same_setup(page, service, example):
+    """Obstacles, the coupling, the payload, per-arm expectations: read into the form and
+    saved from it, the same setup."""
+    got = service.http.post("/api/setups", params={"name": example}, headers={
+        **service.auth, **TOML}, content=(ROOT / "examples" / f"{example}.toml").read_bytes())
+    assert got.status_code == 201, got.text
     open_form(page, service)
-    page.fill("#setup-save-name", "line-copy")
+    page.select_option("#setup", example)
+    wait_js(page, f"document.getElementById('setup-save-name').value === '{example}'")
+    page.fill("#setup-save-name", f"{example}-copy")
     page.click("#setup-save")
-    wait_js(page, "document.getElementById('message').textContent"
-                  ".startsWith('setup line-copy saved')")
-    copy = service.http.get("/api/setups/line-copy").json()["setup"]
-    assert copy == service.http.get("/api/setups/line").json()["setup"]
+    wait_js(page, f"document.getElementById('message').textContent"
+                  f".startsWith('setup {example}-copy saved')")
+    copy = service.http.get(f"/api/setups/{example}-copy").json()["setup"]
+    assert copy == service.http.get(f"/api/setups/{example}").json()["setup"]
     # the run control offers it at once, chosen
-    wait_js(page, "document.getElementById('setup').value === 'line-copy'")
+    wait_js(page, f"document.getElementById('setup').value === '{example}-copy'")
 
 
 def test_refusals_show_at_their_fields(page, service, tmp_path):
