@@ -4,7 +4,12 @@
 // user wrote (notes, names, fault details, the service's messages) goes in as textContent.
 
 import * as api from "./api.js";
+import { Captures } from "./captures.js";
+import { runRow } from "./history.js";
+import { Overlay } from "./overlay.js";
+import { ParamGroup } from "./params.js";
 import { TracePlot } from "./plots.js";
+import { setupEditor } from "./setup_form.js";
 import { openStream } from "./stream.js";
 import { XY_CHANNELS, XYView } from "./xy.js";
 
@@ -17,8 +22,19 @@ const ENDED = new Set(["done", "stopped", "faulted", "interrupted", "invalid"]);
 const hc = {
   estopKey: ESTOP_KEY, linkUp: false, health: null, setup: null, symbols: [], ticked: new Set(),
   plots: [], xy: new XYView($("xy")), run: null, paused: false,
+  overlay: new Overlay($("overlay-xy"), $("overlay-plot"), $("overlay-legend")),
   stream: { state: "none", samples: 0, lost: 0, end: null, channels: [] },
 };
+hc.group = new ParamGroup({
+  param: $("group-param"), value: $("group-value"), add: $("group-add"), list: $("group-list"),
+  tick: $("group-tick"), ramp: $("group-ramp"), apply: $("group-apply"),
+}, show, () => hc.run);
+hc.captures = new Captures({
+  symbol: $("cap-symbol"), kind: $("cap-kind"), level: $("cap-level"), mode: $("cap-mode"),
+  points: $("cap-points"), pre: $("cap-pre"), decimation: $("cap-decimation"),
+  channels: $("cap-channels"), arm: $("cap-arm"), state: $("cap-state"),
+  plot: $("capture-plot"),
+}, show, () => hc.run);
 window.hilConsole = hc;  // the page's state, for the lab's own scripts and the tests
 
 function show(text) {
@@ -67,7 +83,7 @@ function onHealth(up, health) {
 }
 
 // -- setups and symbols -----------------------------------------------------------------
-async function loadSetups() {
+async function loadSetups(keep = $("setup").value) {
   const select = $("setup");
   let setups;
   try {
@@ -83,6 +99,7 @@ async function loadSetups() {
     option.textContent = s.setup_name ? `${s.name} (${s.setup_name})` : s.name;
     select.append(option);
   }
+  if (setups.some((s) => s.name === keep)) select.value = keep;
   if (!setups.length) show("no setups stored yet: POST /api/setups (docs/service.md)");
   else await chooseSetup(select.value);
 }
@@ -97,21 +114,33 @@ async function chooseSetup(name) {
     show(`setup ${name}: ${e.message}`);
     return;
   }
+  if (hc.editor) hc.editor.load(name, hc.setup);
   hc.xy.setSetup(hc.setup);
   hc.xy.draw();
   renderSymbols();
-  const params = $("param");
-  params.replaceChildren();
-  for (const s of hc.symbols.filter((x) => x.writable)) {
-    const option = document.createElement("option");
-    option.value = s.name;
-    option.textContent = s.unit ? `${s.name} (${s.unit})` : s.name;
-    params.append(option);
-  }
+  fillSymbols($("param"), hc.symbols.filter((x) => x.writable));
+  hc.group.setSymbols(hc.symbols.filter((x) => x.writable));
+  hc.captures.setSymbols(hc.symbols);
+  fillSymbols($("overlay-signal"), hc.symbols, "none");
   if (!hc.plots.length) {
     const found = DEFAULT_PLOT.filter((n) => hc.symbols.some((s) => s.name === n));
     if (found.length) addPlot(found);
   }
+}
+
+// A <select> of symbols, keeping its choice when the new table has it; `none`: a first
+// option meaning no symbol.
+function fillSymbols(select, symbols, none = "") {
+  const was = select.value;
+  select.replaceChildren();
+  const options = symbols.map((s) => [s.name, s.unit ? `${s.name} (${s.unit})` : s.name]);
+  for (const [value, label] of none ? [["", none], ...options] : options) {
+    const option = document.createElement("option");
+    option.value = value;
+    option.textContent = label;
+    select.append(option);
+  }
+  if (symbols.some((s) => s.name === was)) select.value = was;
 }
 
 function unitOf(name) {
@@ -366,32 +395,7 @@ async function saveNotes() {
   }
 }
 
-// What a run's row offers to download: the exports (docs/service.md), the figure, the trace.
-const DOWNLOADS = [["csv", "trace.csv"], ["txt", "trace.txt"], ["mat", "trace.mat"],
-                   ["h5", "trace.h5"], ["mcap", "trace.mcap"], ["mf4", "trace.mf4"],
-                   ["png", "figure.png"], ["svg", "figure.svg"], ["htr", "files/trace.htr"]];
-
-// A download through fetch, so the tab's token goes with it (a link cannot carry it).
-async function download(runId, file) {
-  try {
-    const headers = api.token() ? { authorization: `Bearer ${api.token()}` } : {};
-    const response = await fetch(`/api/runs/${runId}/${file}`, { headers, cache: "no-store" });
-    if (!response.ok) throw new Error(`HTTP ${response.status}`);
-    const url = URL.createObjectURL(await response.blob());
-    const a = document.createElement("a");
-    a.href = url;
-    a.download = `run-${runId}-${file.split("/").pop()}`;
-    document.body.append(a);
-    a.click();
-    a.remove();
-    setTimeout(() => URL.revokeObjectURL(url), 60000);
-    show(`run ${runId}: ${a.download}`);
-  } catch (e) {
-    show(`run ${runId} ${file}: ${e.message}`);
-  }
-}
-
-// The history, newest first (GET /api/runs): every cell is text, the notes included.
+// The history, newest first (GET /api/runs; web/history.js draws its rows).
 async function loadRuns() {
   let page;
   try {
@@ -400,32 +404,21 @@ async function loadRuns() {
     show(`runs: ${e.message}`);
     return;
   }
-  const rows = page.runs.map((run) => {
-    const tr = document.createElement("tr");
-    const cells = [run.id, run.setup_name, run.state, (run.created_utc || "").slice(0, 19),
-                   run.fault ? `${run.fault} ${run.fault_detail || ""}` : "", run.started_by,
-                   run.notes];
-    cells.forEach((value, i) => {
-      const td = document.createElement("td");
-      td.textContent = value === null || value === undefined ? "" : String(value);
-      if (i === cells.length - 1) td.className = "notes";
-      tr.append(td);
-    });
-    const files = document.createElement("td");
-    for (const [label, file] of DOWNLOADS) {
-      const button = document.createElement("button");
-      button.type = "button";
-      button.className = "file";
-      button.dataset.file = file;
-      button.textContent = label;
-      button.addEventListener("click", () => download(run.id, file));
-      files.append(button);
-    }
-    tr.dataset.run = String(run.id);
-    tr.append(files);
-    return tr;
-  });
-  $("runs").replaceChildren(...rows);
+  $("runs").replaceChildren(...page.runs.map((run) => runRow(run, hc.overlay, show)));
+}
+
+// The setup's form needs the setup's schema, which beyond loopback needs the token too: made
+// at the start and, when that failed, once a token is given.
+async function makeEditor() {
+  if (hc.editor) return;
+  try {
+    hc.editor = await setupEditor(api, {
+      root: $("setup-form"), nameInput: $("setup-save-name"), save: $("setup-save"),
+      revert: $("setup-revert"),
+    }, show, (name) => loadSetups(name));
+  } catch (e) {
+    show(`the setup form: ${e.message}`);
+  }
 }
 
 // -- wiring -------------------------------------------------------------------------------
@@ -441,8 +434,25 @@ $("estop-reset").addEventListener("click", estopReset);
 $("token").value = api.token();
 $("token").addEventListener("input", () => api.setToken($("token").value.trim()));
 // bound beyond loopback, reads need the token too: read again once one is given
-$("token").addEventListener("change", () => { loadSetups(); loadRuns(); });
+$("token").addEventListener("change", async () => {
+  await makeEditor();
+  loadSetups();
+  loadRuns();
+});
 $("refresh-runs").addEventListener("click", loadRuns);
+$("overlay-show").addEventListener("click", async () => {
+  if (!hc.overlay.chosen.size) {
+    show("tick one or more finished runs in the history first");
+    return;
+  }
+  try {
+    await hc.overlay.show($("overlay-signal").value);
+    show(`overlay of ${hc.overlay.data.legend.join("; ")}`);
+  } catch (e) {
+    show(`overlay: ${e.message}`);
+  }
+});
+$("overlay-clear").addEventListener("click", () => { hc.overlay.clear(); loadRuns(); });
 $("setup").addEventListener("change", () => chooseSetup($("setup").value));
 $("search").addEventListener("input", renderSymbols);
 $("add-plot").addEventListener("click", () => addPlot([...hc.ticked]));
@@ -459,10 +469,11 @@ $("save-notes").addEventListener("click", saveNotes);
 $("apply").addEventListener("click", applyParam);
 window.addEventListener("resize", () => {
   hc.plots.forEach((p) => p.resize($("plots").clientWidth));
+  hc.overlay.resize();
 });
 
 api.watchHealth(onHealth);
 setInterval(pollRun, POLL_MS);
 requestAnimationFrame(frame);
-loadSetups();
 loadRuns();
+makeEditor().finally(() => loadSetups());
