@@ -252,3 +252,23 @@ def test_the_lockstep_rig_refuses_rig_operations_with_its_reason(tmp_path):
             assert got.status_code == 409 and "lockstep" in got.json()["detail"], got.text
     finally:
         assert not svc.kill()
+
+
+def test_the_estop_ends_a_jog_and_latches_the_rig(sim_service, homed):
+    """The e-stop (no token) while a jog is renewed: the session faults `estop_request` (its
+    loop's flag, zero torque from the next tick); every rig operation is refused until the
+    authenticated reset, then a jog starts a new session."""
+    http, auth = sim_service.http, sim_service.auth
+    jog = {"joint": "right.q1", "speed_rad_s": -0.1}
+    assert http.post("/api/rig/jog", headers=auth, json=jog).status_code == 200
+    assert http.post("/api/estop").status_code == 200
+    session = _wait(lambda: (s := http.get("/api/rig").json()["session"]).get("ended") and s,
+                    10, "ended by the e-stop")
+    assert session["state"] == "faulted" and "estop_request" in session["ended"], session
+    for op, body in (("jog", jog), ("move", {"q": {"left": [1.9, -1.6]}}), ("home", None)):
+        refused = http.post(f"/api/rig/{op}", headers=auth, json=body)
+        assert refused.status_code == 409 and "e-stop" in refused.json()["detail"], op
+    assert http.post("/api/estop/reset", headers=auth).status_code == 200
+    again = http.post("/api/rig/jog", headers=auth, json=jog, timeout=300)
+    assert again.status_code == 200, again.text
+    assert http.get("/api/rig").json()["session"]["state"] == "running"

@@ -99,13 +99,17 @@ class RigSession:
                     loop.client().send("stop", by="rig session")
                 loop.join(timeout_s)
             loop.cleanup()
-            path = self.folder / "loop.json"
-            with contextlib.suppress(OSError, ValueError):
-                self.result = json.loads(path.read_text())
+            self._read_result()
         if self.claim is not None:
             self.claim.release()
             self.claim = None
         return self.result
+
+    def _read_result(self):
+        """loop.json, once the loop has written it (it has ended)."""
+        if self.result is None:
+            with contextlib.suppress(OSError, ValueError):
+                self.result = json.loads((self.folder / "loop.json").read_text())
 
     def estop(self) -> bool:
         """Raise the loop's e-stop flag (zero torque from its next tick); False without a
@@ -121,6 +125,7 @@ class RigSession:
     def state(self) -> RunState:
         symbols = None if self.loop is None else self.loop.symbols
         if symbols is None or not self.alive:
+            self._read_result()
             return RunState.IDLE if self.result is None else RunState[
                 str(self.result.get("state", "faulted")).upper()]
         return RunState(int(symbols.get("loop.state")))
