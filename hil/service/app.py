@@ -26,7 +26,7 @@ from hil.service.console import WEB, mount_console
 from hil.service.estop import router as estop_router
 from hil.service.frames import TicketStore
 from hil.service.rig_api import router as rig_router
-from hil.service.runs import Rig, RunManager, prune
+from hil.service.runs import MAX_DURATION_S, Rig, RunManager, prune
 from hil.service.runs_api import router as runs_router
 from hil.service.security import BODY_LIMIT, Door, TokenBook, default_hosts, is_loopback
 from hil.service.setups import router as setups_router
@@ -60,6 +60,7 @@ class ServiceConfig:
     profile: str | None = None
     allowed_hosts: tuple = ()
     disk_budget: int = 20 * GB
+    max_duration_s: float = MAX_DURATION_S  # the longest run a request may start
     body_limit: int = BODY_LIMIT
 
     @property
@@ -111,6 +112,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
     store = Store(data)
     interrupted = store.mark_interrupted()
     runs = RunManager(store, config.rig, data / "runs", loosest_profile=config.profile,
+                      max_duration_s=config.max_duration_s,
                       estop_dir=data)
     service = Service(config, store, runs)
     runs.on_end = lambda: service.prune(ended=True)
@@ -136,6 +138,7 @@ def create_app(config: ServiceConfig) -> FastAPI:
                               "(docs/service.md).")
     app.state.hil = service
     errors.install(app)
+    errors.document(app)
     app.include_router(setups_router)
     app.include_router(runs_router)
     app.include_router(estop_router)

@@ -64,3 +64,33 @@ def install(app: FastAPI):
     app.add_exception_handler(TimeoutError, no_answer)
     app.add_exception_handler(RequestValidationError, invalid_request)
     app.add_exception_handler(HTTPException, http_error)
+
+
+# The 422 body as documented in the OpenAPI document, instead of FastAPI's own shape (which
+# the handlers above never send): a client and schemathesis check the real one.
+SETUP_INVALID_SCHEMA = {
+    "title": "SetupInvalid", "type": "object",
+    "required": ["error", "errors", "field", "reason"],
+    "properties": {
+        "error": {"type": "string",
+                  "description": "the error's kind: SetupInvalid or one of its kinds"},
+        "errors": {"type": "array", "minItems": 1, "items": {
+            "type": "object", "required": ["field", "reason"],
+            "properties": {"field": {"type": "string"}, "reason": {"type": "string"}}}},
+        "field": {"type": "string", "description": "the first error's field"},
+        "reason": {"type": "string", "description": "the first error's reason"}}}
+
+
+def document(app: FastAPI):
+    """The OpenAPI document with the 422 body the service sends (SETUP_INVALID_SCHEMA)."""
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = generate()
+            schemas = schema.get("components", {}).get("schemas", {})
+            schemas["HTTPValidationError"] = SETUP_INVALID_SCHEMA
+            schemas.pop("ValidationError", None)
+        return app.openapi_schema
+
+    app.openapi = openapi

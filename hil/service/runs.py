@@ -34,6 +34,7 @@ _logger = logging.getLogger("hil.service")
 ROOT = Path(__file__).resolve().parent.parent.parent
 # The moves a caller can ask for: command -> the state it leads to.
 MOVES = {"hold": RunState.HELD, "resume": RunState.RUNNING, "stop": RunState.STOPPING}
+MAX_DURATION_S = 24 * 3600.0  # the longest run a request may start, by default
 LIVE_SYMBOLS = {"late_ticks": "loop.late_ticks", "overruns": "loop.overruns",
                 "compute_us": "loop.compute_us", "lateness_us": "loop.lateness_us"}
 
@@ -118,8 +119,9 @@ class RunManager:
     """The runs of the service's rig, in the store; at most one active."""
 
     def __init__(self, store: Store, rig: Rig, runs_dir, *, loosest_profile: str | None = None,
-                 on_end=None, estop_dir=None):
+                 on_end=None, estop_dir=None, max_duration_s: float = MAX_DURATION_S):
         self.store, self.rig = store, rig
+        self.max_duration_s = max_duration_s  # `hil serve --max-duration`
         self.runs_dir = Path(runs_dir)
         self.loosest = PROFILES[loosest_profile or rig.default_profile]
         self.on_end = on_end  # called (no arguments) after each run's record is stored
@@ -150,6 +152,11 @@ class RunManager:
         setup = setup_from_dict(stored["setup"])
         self.check_profile(request.profile, "profile")
         self.check_profile(setup.profile, "setup.profile")
+        seconds = request.duration_s or setup.total_duration_s
+        if seconds > self.max_duration_s:
+            raise SetupInvalid([FieldError("duration_s", (
+                f"{seconds:g} s is longer than the {self.max_duration_s:g} s this service "
+                f"runs (hil serve --max-duration)"))])
         with self._lock:
             latched = self.estop_latch.latched
             if latched is not None:

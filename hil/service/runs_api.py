@@ -13,10 +13,9 @@ from hil.errors import NotFound
 from hil.experiment.rundir import RunDirectory
 from hil.outcome import RunState
 from hil.safety.profiles import PROFILE_NAMES
-from hil.service.runs import RunRequest
+from hil.service.runs import MAX_DURATION_S, RunRequest
 
 router = APIRouter(prefix="/api", tags=["runs"])
-MAX_DURATION_S = 24 * 3600.0
 MAX_ID = 2**62  # ids, versions and ticks fit SQLite's and the loop's int64 with room
 RunId = Annotated[int, Path(ge=1, le=MAX_ID, description="the run's id")]
 STATES = tuple(s.label for s in RunState)

@@ -1,6 +1,6 @@
 """`hil serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR] [--rig lockstep|sim|FILE]
-[--profile NAME] [--allowed-host NAME ...] [--disk-budget 20GB] [--demo]`: the service
-(docs/service.md) on uvicorn, with one rig: `lockstep` (each run's stand-in in its loop
+[--profile NAME] [--allowed-host NAME ...] [--disk-budget 20GB] [--max-duration S] [--demo]`:
+the service (docs/service.md) on uvicorn, with one rig: `lockstep` (each run's stand-in in its loop
 process, paced), `sim` (a `hil sim` process owned for the service's lifetime, runs free
 against it) or the connection file of a real rig. The token is HIL_TOKEN's, else made now,
 printed once and written to DATA_DIR/token (mode 0600). `--demo` starts a paced demo run
@@ -9,6 +9,7 @@ once the service is up."""
 import argparse
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -21,7 +22,7 @@ import uvicorn
 
 from hil.service.app import GB, ServiceConfig, create_app, service_log
 from hil.service.frames import listening_socket
-from hil.service.runs import ROOT, Rig
+from hil.service.runs import MAX_DURATION_S, ROOT, Rig
 from hil.service.security import new_token, write_token
 
 UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": GB, "tb": 10**12, "kib": 1 << 10,
@@ -82,9 +83,23 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--disk-budget", type=parse_size, default=20 * GB,
                    help="the run directories' budget (default 20GB): the oldest unpinned "
                         "runs lose their traces first")
+    p.add_argument("--max-duration", type=_seconds, default=MAX_DURATION_S, metavar="S",
+                   help="the longest run a request may start, s (default one day): a "
+                        "request or a setup longer than that is refused on duration_s")
     p.add_argument("--demo", action="store_true",
                    help="start a paced demo run once the service is up")
     return p
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"a number of seconds in (0, {MAX_DURATION_S:g}], "
+                                         f"got {text!r}")
+    return value
 
 
 def _say(text: str):
@@ -140,7 +155,7 @@ def main(argv=None) -> int:
     config = ServiceConfig(data_dir=data, token=token or new_token(), host=args.host,
                            port=args.port, rig=args.rig, profile=args.profile,
                            allowed_hosts=tuple(args.allowed_host),
-                           disk_budget=args.disk_budget)
+                           disk_budget=args.disk_budget, max_duration_s=args.max_duration)
     app = create_app(config)
     base = f"http://{'127.0.0.1' if args.host in ('0.0.0.0', '::') else shown}:{args.port}"
     if token is None:
