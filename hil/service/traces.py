@@ -82,7 +82,7 @@ def _row(request: Request, run_id: int) -> dict:
 
 def _trace_dir(request: Request, run_id: int) -> RunDirectory:
     """The run directory of a run with a trace file: 410 once the disk budget pruned it, 409
-    while the run has not written one yet."""
+    while the run has not written one, or no record in it, yet."""
     row = _row(request, run_id)
     out = RunDirectory(row["run_dir"])
     if row["trace_pruned"]:
@@ -90,7 +90,11 @@ def _trace_dir(request: Request, run_id: int) -> RunDirectory:
                                  "run to keep its trace)")
     if not row["run_dir"] or not out.trace.is_file():
         raise IllegalStateMove(row["state"], "read the trace", ())
-    return out
+    with contextlib.suppress(OSError, ValueError):  # a header not yet whole: no records either
+        _, first, size = read_header(str(out.trace))
+        if size > first:
+            return out
+    raise IllegalStateMove(row["state"], "read the trace (no records yet)", ())
 
 
 def _send_file(out: RunDirectory, write, name: str, fmt: str) -> FileResponse:
