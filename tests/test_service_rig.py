@@ -10,6 +10,7 @@ import math
 import threading
 import time
 
+import httpx
 import numpy as np
 import pytest
 from service_process import ROOT, Service
@@ -104,21 +105,31 @@ def test_homing_reads_the_true_angles(sim_service, homed):
     assert all(d["torque_mode"] and d["analog_mode"] for d in after["drives"]), after["drives"]
     q, truth = np.array(after["session"]["q"]), np.array(after["standin"]["q"])
     np.testing.assert_allclose(q, truth, atol=2 * RESOLVER_RAD)
+    counters = after["session"]["counters"]
+    assert counters["seq"] > 0 and counters["drive_alarms"] == 0 and counters["enabled"] == 2
 
 
 def test_a_jog_moves_within_half_a_second_and_stops_unrenewed(sim_service, homed):
     http, auth = sim_service.http, sim_service.auth
     q0 = _truth(http)
+    answers = []
+
+    def renew():  # every 0.1 s for 1 s, as a held key would
+        with httpx.Client(base_url=sim_service.url, headers=auth, timeout=30) as own:
+            for _ in range(10):
+                answers.append(own.post("/api/rig/jog", json={"joint": "left.q1",
+                                                               "speed_rad_s": 0.2}))
+                time.sleep(0.1)
+
     t0 = time.monotonic()
-    moved_at = None
-    while time.monotonic() - t0 < 1.0:  # renewed every 0.1 s for 1 s
-        got = http.post("/api/rig/jog", headers=auth,
-                        json={"joint": "left.q1", "speed_rad_s": 0.2})
-        assert got.status_code == 200, got.text
-        if moved_at is None and abs(_truth(http)[0, 0] - q0[0, 0]) > 1e-3:
-            moved_at = time.monotonic() - t0
-        time.sleep(0.1)
-    assert moved_at is not None and moved_at <= 0.5, moved_at
+    renewer = threading.Thread(target=renew)
+    renewer.start()
+    # the first poll that sees the plant's own joint moved: an upper bound of the delay
+    moved_at = _wait(lambda: abs(_truth(http)[0, 0] - q0[0, 0]) > 1e-3
+                     and time.monotonic() - t0, 1.0, "moved")
+    renewer.join()
+    assert all(a.status_code == 200 for a in answers), [a.text for a in answers]
+    assert moved_at <= 0.5, moved_at
     assert _truth(http)[0, 0] - q0[0, 0] > 0.05  # about 0.2 rad/s for 1 s
     time.sleep(0.6)  # the renewal missed: the jog has ended and the arm settled
     held = _truth(http)

@@ -25,6 +25,8 @@ from hil.loop.states import RunState
 from hil.loop.symbols import arm_joint_names
 from hil.safety.profiles import PROFILES
 
+# The bridge's and the drives' counters of the loop's rig signals (hil.loop.rig_signals).
+COUNTERS = ("seq", "lost_frames", "stale_frames", "drive_alarms", "enabled")
 START_TIMEOUT_S = 180.0  # a first start in a fresh tree compiles the loop's kernels
 
 
@@ -150,7 +152,9 @@ class RigSession:
 
     def pose(self) -> dict:
         """The measured angles, the operator's reference and goal ([arm, joint] rad lists),
-        the joint speeds (rad/s), the motion and the tick; {} without a running loop."""
+        the joint speeds (rad/s), the motion, the tick and the rig's counters (COUNTERS: the
+        bridge's frame seq, lost and stale frames, drives with an alarm, arms enabled); {}
+        without a running loop."""
         symbols = None if self.loop is None else self.loop.symbols
         if symbols is None or not self.alive:
             return {}
@@ -161,4 +165,5 @@ class RigSession:
 
         return {"q": arr("q"), "ref": arr("q", "rig.ref."), "goal": arr("q", "rig.goal."),
                 "qd": arr("qd", "rig."), "motion": MOTIONS[int(symbols.get("rig.motion"))],
-                "tick": int(symbols.get("loop.tick")), "state": self.state().label}
+                "tick": int(symbols.get("loop.tick")), "state": self.state().label,
+                "counters": {k: int(symbols.get(f"rig.{k}")) for k in COUNTERS}}
