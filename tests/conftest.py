@@ -13,6 +13,7 @@ TIERS = {
     "test_contracts.py": "unit",
     "test_setup_schema.py": "unit",
     "test_compiled.py": "unit",
+    "test_compiled_cache.py": "unit",
     "test_coordination.py": "unit",
     "test_cyclictest.py": "unit",
     "test_drivers.py": "unit",
