@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
+from compiled.calls import INT, Kernel, array
 from drivers.accel import ACC_FIELDS, AccelChannel, accel_convert
-from drivers.compiled import Pinned
 from drivers.encoder import ENC_FIELDS, EncoderChannel, encoder_update
 from drivers.errors import DriveAlarmError, DriverError
 from drivers.interface import Measurement, RigInterface
@@ -87,6 +87,16 @@ def convert_kernel(counters, adc, status, drive_counts, joints, encoders, accels
         enabled[arm] = (status >> (STATUS_ENABLE_BIT0 + arm)) & 1
 
 
+# The two kernels through their entry points (compiled.calls): tau and the frame's registers
+# (the bridge's are new every frame) are only read.
+_F2 = array("float64", 2)
+_COMMAND = Kernel(command_kernel, tau=array("float64", 2, readonly=True), joints=_F2,
+                  codes=array("int64", 1), drive_tau=array("float64", 1))
+_CONVERT = Kernel(convert_kernel, counters=array("uint32", 1, readonly=True),
+                  adc=array("int16", 1, readonly=True), status=INT,
+                  drive_counts=array("int64", 1), joints=_F2, encoders=_F2, accels=_F2, q=_F2,
+                  accel=_F2, drive_alarm=array("bool", 2), enabled=array("bool", 1))
+
 class RigIO(RigInterface):
     """Both arms through one I/O board, one drive chain and, for joints on CiA-402 drives,
     one CAN network (drivers.cia402.Cia402Chain); a context manager that closes them."""
@@ -134,12 +144,19 @@ class RigIO(RigInterface):
         self._late = 0  # the board's late_answers when the frame in use came
         self._feedback = {}  # node id -> DriveFeedback of the CiA-402 drives
         self.clamped = 0  # ticks where a command exceeded a torque limit
-        # command_kernel without numba's per-call dispatch (drivers.compiled), while write
-        # is given the torque array it was pinned for.
-        self._command_pin, self._commanded = Pinned(command_kernel), None
-        # convert_kernel likewise, while the frame's arrays (the same every tick in lockstep;
-        # new ones from the bridge) and the measurement's are the ones it was pinned for.
-        self._convert_pin, self._converted = Pinned(convert_kernel), (None,) * 6
+        # The kernels bound to the tables and the measurement's arrays, RigIO's own; write's
+        # torque and the frame's registers (the same every tick in lockstep, new ones from
+        # the bridge) when a new one comes.
+        m = self.measurement
+        self._measured = (m.q, m.accel, m.drive_alarm, m.enabled)
+        self._command = _COMMAND.bind(joints=self._joint_table, codes=self._codes,
+                                      drive_tau=self._drive_tau)
+        self._commanded = None
+        self._convert_kernel = _CONVERT.bind(
+            drive_counts=self._drive_counts, joints=self._joint_table,
+            encoders=self._encoder_table, accels=self._accel_table, q=m.q, accel=m.accel,
+            drive_alarm=m.drive_alarm, enabled=m.enabled)
+        self._registers = (None, None)
 
     # -- set-up ---------------------------------------------------------------------------
     def configure(self) -> dict:
@@ -254,14 +271,12 @@ class RigIO(RigInterface):
         description's limits; the board's answer becomes the next measurement."""
         if tau is not self._commanded:  # a torque array not seen before: check it
             given = tau
-            tau = np.asarray(tau, dtype=np.float64)
+            tau = np.ascontiguousarray(tau, dtype=np.float64)
             if tau.shape != (2, 2):
                 raise ValueError(f"tau must be [arm, joint] of shape (2, 2), got {tau.shape}")
-            if given is tau:  # the caller's own array: pinned once it comes twice
-                self._command, (self._commanded,) = self._command_pin.for_args(
-                    (tau,), tau, self._joint_table, self._codes, self._drive_tau)
-            else:  # a converted copy, new every call: the dispatcher
-                self._command, self._commanded = command_kernel, None
+            _COMMAND.bind(tau=tau)
+            # the caller's own array is recognised from now on; a converted copy is new
+            self._commanded = given if given is tau else None
         clamped = self._command(tau, self._joint_table, self._codes, self._drive_tau)
         if clamped < 0:
             raise ValueError(f"torque command is not a number: {tau.tolist()}")
@@ -320,15 +335,12 @@ class RigIO(RigInterface):
             for k, j in enumerate(self._joints):
                 if j.drive == "cia402":
                     self._drive_counts[k] = self._feedback[j.axis].position_counts
-        counters, adc, q, accel, alarm, enabled = (f.counters, f.adc, m.q, m.accel,
-                                                   m.drive_alarm, m.enabled)
-        s_counters, s_adc, s_q, s_accel, s_alarm, s_enabled = self._converted
-        if (counters is not s_counters or adc is not s_adc or q is not s_q
-                or accel is not s_accel or alarm is not s_alarm or enabled is not s_enabled):
-            self._convert_kernel, self._converted = self._convert_pin.for_args(
-                (counters, adc, q, accel, alarm, enabled), counters, adc, 0, self._drive_counts,
-                self._joint_table, self._encoder_table, self._accel_table, q, accel, alarm,
-                enabled)
+        counters, adc = f.counters, f.adc
+        s_counters, s_adc = self._registers
+        if counters is not s_counters or adc is not s_adc:  # another frame's registers
+            _CONVERT.bind(counters=counters, adc=adc)
+            self._registers = (counters, adc)
+        q, accel, alarm, enabled = self._measured
         self._convert_kernel(counters, adc, f.status, self._drive_counts, self._joint_table,
                              self._encoder_table, self._accel_table, q, accel, alarm, enabled)
         if self.cia402 is not None:

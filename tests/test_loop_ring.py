@@ -163,12 +163,12 @@ def test_writer_death_is_seen(prefix):
 
 
 def test_a_time_given_first_as_an_int_is_still_recorded_exactly_later(prefix):
-    """The record's body is one compiled call, pinned on its first use (drivers.compiled):
-    an int compute time on the first record must not make later float times integers."""
+    """The record's body is one compiled call for declared kinds (compiled.calls): an int
+    compute time on the first record must not make later float times integers."""
     table = make_table()
     ring = TraceRing.create(f"{prefix}_ring", table, 8, 1e-3)
     reader = RingReader(f"{prefix}_ring")
-    for k in range(4):  # the first two with int times: the second pins the call
+    for k in range(4):  # the first two with int times
         ring.publish(k, k * 1e-3, 7 if k < 2 else 7.25, 0 if k < 2 else 0.125, 0, table.values)
     got = reader.read().records
     np.testing.assert_array_equal(got[:, 2], [7.0, 7.0, 7.25, 7.25])

@@ -35,7 +35,7 @@ of isotropic K, B on the straight line from start to target).
 import numpy as np
 from numba import njit
 
-from drivers.compiled import Pinned
+from compiled.calls import Kernel, array
 from hil.control.packed import field, pack, starts
 from hil.maths.kinematics import fk, jacobian, jdot_qd
 from hil.maths.model import (
@@ -242,6 +242,16 @@ def _per_arm(value, name):
     return np.stack([spd_matrix(m, name)] * 2)
 
 
+# The laws through their entry points (compiled.calls): the inputs are only read, in any
+# layout (the estimators' outputs are views).
+_INPUT = array("float64", 2, "A", readonly=True)
+
+
+def _law(update) -> Kernel:
+    return Kernel(update, s=array("float64", 1), comp=array("float64", 1, readonly=True),
+                  q=_INPUT, qd=_INPUT, x_d=_INPUT, xd_d=_INPUT, f_ext=_INPUT, f_v=_INPUT)
+
+
 class ImpedanceController:
     """Both arms' impedance controllers; state lives in preallocated [arm, ...] arrays.
 
@@ -252,7 +262,7 @@ class ImpedanceController:
     `coef`, `Minv`, `K`, `B` are views of one buffer (STATE_FIELDS): change them in place.
     """
 
-    kernel = None  # set by the subclasses: the per-tick kernel on the packed state
+    kernel: Kernel  # set by the subclasses: the per-tick law on the packed state
 
     def __init__(self, kinematics, models, M, K, B, compensation=None):
         self.M = _per_arm(M, "M")
@@ -270,11 +280,9 @@ class ImpedanceController:
         self.comp = np.array([1.0 if compensation.get(t, True) else 0.0
                               for t in COMPENSATION_TERMS])
         self._zero = np.zeros((2, 2))
-        # The compiled law without numba's per-call dispatch (drivers.compiled), while
-        # update is given the arrays it was pinned for.
-        self._pin = Pinned(type(self).kernel)
+        # The law bound to the state it owns; the inputs when new ones come.
+        self._kernel = type(self).kernel.bind(s=self._state)
         self._inputs = (None,) * 7
-        self._kernel = type(self).kernel
 
     def update(self, q, qd, x_d, xd_d=None, f_ext=None, f_v=None) -> np.ndarray:
         """Torques (N m, [arm, joint]) for measured q, qd and targets x_d (m), xd_d (m/s);
@@ -288,9 +296,9 @@ class ImpedanceController:
         s_c, s_q, s_qd, s_x, s_xd, s_f, s_fv = self._inputs
         if (q is not s_q or qd is not s_qd or x_d is not s_x or xd_d is not s_xd
                 or f_ext is not s_f or f_v is not s_fv or comp is not s_c):
-            self._kernel, self._inputs = self._pin.for_args(
-                (comp, q, qd, x_d, xd_d, f_ext, f_v), self._state, comp, q, qd, x_d, xd_d,
-                f_ext, f_v)
+            type(self).kernel.bind(comp=comp, q=q, qd=qd, x_d=x_d, xd_d=xd_d, f_ext=f_ext,
+                                   f_v=f_v)
+            self._inputs = (comp, q, qd, x_d, xd_d, f_ext, f_v)
         self._kernel(self._state, comp, q, qd, x_d, xd_d, f_ext, f_v)
         return self.tau
 
@@ -299,12 +307,12 @@ class ThreePartImpedance(ImpedanceController):
     """Linear Cartesian law, Cartesian decoupling of a joint-decoupled arm, joint decoupling
     (5.1.3, eqs 5-24..5-26)."""
 
-    kernel = three_part_update
+    kernel = _law(three_part_update)
 
 
 class TwoPartImpedance(ImpedanceController):
     """Linear Cartesian law and Cartesian decoupling in Cartesian space (5.1.2, eqs
     5-17..5-23): the original scheme the three-part one is compared with (Table 5-1)."""
 
-    kernel = two_part_update
+    kernel = _law(two_part_update)
 

@@ -38,7 +38,7 @@ every tick either way: each is what the arm was driven with over its period.
 import numpy as np
 from numba import njit
 
-from drivers.compiled import Pinned
+from compiled.calls import BOOL, FLOAT, Kernel, array
 from hil.control.impedance import COMP_INERTIA
 from hil.control.packed import field, pack, starts
 from hil.control.predictor import HISTORY, am_predict_correct, push_history_gap
@@ -113,6 +113,14 @@ def observer_update(s, comp, gain, predict, q, qdd_meas, qdd_c, dt, period):
                     field(s, _TAU, (2, 2)), gap_steps(dt, period))
 
 
+# observer_update through its entry point (compiled.calls): the inputs are only read, in any
+# layout (the EKF's acceleration is a column view of its state).
+_INPUT = array("float64", 2, "A", readonly=True)
+_UPDATE = Kernel(observer_update, s=array("float64", 1),
+                 comp=array("float64", 1, readonly=True), gain=FLOAT, predict=BOOL, q=_INPUT,
+                 qdd_meas=_INPUT, qdd_c=_INPUT, dt=FLOAT, period=FLOAT)
+
+
 class PerturbationObserver:
     """The observer for both arms (module docstring); state in preallocated arrays.
 
@@ -145,11 +153,9 @@ class PerturbationObserver:
         self.period_s = float(period_s)
         self.gain = float(gain)
         self.predictor = bool(predictor)
-        # The compiled update without numba's per-call dispatch (drivers.compiled), while
-        # update is given the arrays it was pinned for.
-        self._pin = Pinned(observer_update)
+        # The update bound to the state it owns; the inputs when new ones come.
+        self._update = _UPDATE.bind(s=self._state, period=self.period_s)
         self._inputs = (None,) * 4
-        self._update = observer_update
 
     def update(self, q, qdd_meas, qdd_c, dt_s: float | None = None) -> np.ndarray:
         """Observer torque (N m, [arm, joint]) to add to the controller's for this tick.
@@ -162,9 +168,8 @@ class PerturbationObserver:
         comp = self.comp  # an attribute others may replace (hil.experiment.controller)
         s_comp, s_q, s_meas, s_qdd_c = self._inputs
         if q is not s_q or qdd_meas is not s_meas or qdd_c is not s_qdd_c or comp is not s_comp:
-            self._update, self._inputs = self._pin.for_args(
-                (comp, q, qdd_meas, qdd_c), self._state, comp, self.gain, self.predictor, q,
-                qdd_meas, qdd_c, dt, self.period_s)
+            _UPDATE.bind(comp=comp, q=q, qdd_meas=qdd_meas, qdd_c=qdd_c)
+            self._inputs = (comp, q, qdd_meas, qdd_c)
         self._update(self._state, comp, self.gain, self.predictor, q, qdd_meas, qdd_c, dt,
                      self.period_s)
         return self.tau

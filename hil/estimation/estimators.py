@@ -19,7 +19,7 @@ est.<arm>.qdd<j>_pred (the feed); ident.<arm>.joint<j>.phi<i> when identificatio
 import numpy as np
 from numba import njit
 
-from drivers.compiled import Pinned
+from compiled.calls import FLOAT, INT, Kernel, array
 from drivers.rig import ARMS, RigDescription
 from hil.control.packed import field
 from hil.estimation.accel_from_accelerometer import AccelerometerAcceleration, accelerometer_step
@@ -200,6 +200,13 @@ def ekf_d_model(setting, models) -> np.ndarray:
     return np.stack([np.asarray(setting, dtype=np.float64)] * len(models))
 
 
+# bank_step through its entry point (compiled.calls): the readings are only read.
+_READING = array("float64", 2, readonly=True)
+_STEP = Kernel(bank_step, buf=array("float64", 1), off=array("int64", 1),
+               values=array("float64", 1), q=_READING, accel=_READING, tau=_READING, T=FLOAT,
+               feed=INT, dt=FLOAT)
+
+
 class EstimatorBank:
     """Both arms' estimators, stepped together once per tick.
 
@@ -260,11 +267,10 @@ class EstimatorBank:
             raise ValueError(f"values: must be a float64 block of {size} entries")
         self.index = {name: i for i, name in enumerate(self.names)}
         self._ticks = 0
-        # The compiled step without numba's per-call dispatch (drivers.compiled), while
-        # step is given the arrays it was pinned for.
-        self._pin = Pinned(bank_step)
+        # The step bound to the state and signals the bank owns; the readings when new ones
+        # come.
+        self._bank_step = _STEP.bind(buf=self._state, off=self._offsets, values=self.values)
         self._inputs = (None, None, None)
-        self._bank_step = bank_step
         if self.identifier is not None:
             idn = self.identifier
             out = self.values[size - idn.theta.size:].reshape(idn.theta.shape)
@@ -301,16 +307,15 @@ class EstimatorBank:
              dt_s: float | None = None):
         """One tick: q [arm, joint] rad, accel [arm, (x, y)] m/s^2 (bias-calibrated, sensor
         frame), tau_applied [arm, joint] N m over the period that just ended (float64,
-        C-contiguous; not checked here, the loop passes its own arrays), dt_s the time of
+        C-contiguous; checked when a new array comes: another kind is refused), dt_s the time of
         this sample after the last one (s; None: one period; 0: a repeated sample, which
         changes no estimate; NaN: not known, the estimates hold and the differences start
         again from it)."""
         dt = self.period_s if dt_s is None else float(dt_s)
         seen_q, seen_accel, seen_tau = self._inputs
         if q is not seen_q or accel is not seen_accel or tau_applied is not seen_tau:
-            self._bank_step, self._inputs = self._pin.for_args(
-                (q, accel, tau_applied), self._state, self._offsets, self.values, q, accel,
-                tau_applied, self.period_s, self.feed, dt)
+            _STEP.bind(q=q, accel=accel, tau=tau_applied)
+            self._inputs = (q, accel, tau_applied)
         self._bank_step(self._state, self._offsets, self.values, q, accel, tau_applied,
                         self.period_s, self.feed, dt)
         if self.identifier is not None:

@@ -35,7 +35,7 @@ observer sees its perturbation one tick ahead. See docs/estimation.md.
 import numpy as np
 from numba import njit
 
-from drivers.compiled import Pinned
+from compiled.calls import FLOAT, INT, Kernel, array
 from hil.control.packed import field, pack, starts
 from hil.maths.filters import biquad_gap, butterworth2, gap_steps
 from hil.maths.velocity import second_difference_rate
@@ -90,6 +90,12 @@ def second_difference_kernel(q, state, n_seen, period, filt, dt):
     h2[0] = dt
 
 
+# second_difference_kernel through its entry point (compiled.calls): q is only read.
+_UPDATE = Kernel(second_difference_kernel, q=array("float64", 2, "A", readonly=True),
+                 state=array("float64", 1), n_seen=INT, period=FLOAT,
+                 filt=array("float64", 1, readonly=True), dt=FLOAT)
+
+
 class SecondDifferenceSource:
     """Backward-difference velocity and (optionally filtered) second-difference acceleration
     of both arms' joints: the `second-difference` source of the estimate stage (the bank's
@@ -107,19 +113,17 @@ class SecondDifferenceSource:
         self._q1, self._q2 = views["q1"], views["q2"]
         self.filt_state, self.qd, self.qdd = views["filt_state"], views["qd"], views["qdd"]
         self._seen = 0
-        # The compiled update without numba's per-call dispatch (drivers.compiled), while
-        # update is given the q it was pinned for.
-        self._pin = Pinned(second_difference_kernel)
+        # The update bound to the state it owns; q when a new one comes.
+        self._kernel = _UPDATE.bind(state=self._state, filt=self.filt)
         self._q = None
-        self._kernel = second_difference_kernel
 
     def update(self, q, accel=None, tau_applied=None, dt_s=None):
         """Feed the measured angles of this tick (rad), sampled dt_s (s; None: one period)
         after the last ones; the other readings are not used."""
         dt = self.period_s if dt_s is None else float(dt_s)
         if q is not self._q:
-            self._kernel, (self._q,) = self._pin.for_args((q,), q, self._state, 0,
-                                                          self.period_s, self.filt, dt)
+            _UPDATE.bind(q=q)
+            self._q = q
         self._kernel(q, self._state, self._seen, self.period_s, self.filt, dt)
         if self._seen == 0 or dt > 0.0:
             self._seen = min(self._seen + 1, 2)

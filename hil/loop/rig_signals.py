@@ -10,7 +10,7 @@ time (docs/bench.md, "Figures behind the code").
 import numpy as np
 from numba import njit
 
-from drivers.compiled import Pinned
+from compiled.calls import INT, Kernel, array
 from hil.loop.symbols import SymbolTable, arm_axis_names, arm_joint_names
 
 _MEASUREMENT_ARRAYS = ("q", "accel", "drive_alarm", "enabled")
@@ -45,6 +45,16 @@ def _copy_if_finite(dst, src) -> bool:
         for j in range(2):
             dst[a, j] = src[a, j]
     return True
+
+
+# The two copies through their entry points (compiled.calls): everything they copy from is
+# only read.
+_READ = array("float64", 2, readonly=True)
+_PUBLISH = Kernel(_publish_kernel, values=array("float64", 1),
+                  index=array("int64", 1, readonly=True), q=_READ, accel=_READ,
+                  drive_alarm=array("bool", 2, readonly=True),
+                  enabled=array("bool", 1, readonly=True), seq=INT, lost=INT, stale=INT)
+_COPY = Kernel(_copy_if_finite, dst=array("float64", 2), src=_READ)
 
 
 @njit(cache=True)
@@ -87,10 +97,11 @@ class RigSignals:
         self._index = np.array([self._slots["q"].start, self._slots["accel"].start,
                                 self._i_alarm, self._i_enabled, self._i_seq, self._i_lost,
                                 self._i_stale], dtype=np.int64)
-        # The two compiled copies without numba's per-call dispatch (drivers.compiled),
-        # while they are given the arrays they were pinned for.
-        self._publish_pin, self._published = Pinned(_publish_kernel), (None,) * 4
-        self._copy_pin, self._copied = Pinned(_copy_if_finite), None
+        # The two compiled copies bound to the table; the measurement's arrays and the
+        # torque when new ones come.
+        self._publish = _PUBLISH.bind(values=self.values, index=self._index)
+        self._published = (None,) * 4
+        self._copy, self._copied = _COPY.bind(dst=self.tau), None
 
     def publish(self, m):
         """Copy a measurement into the table (every tick)."""
@@ -100,9 +111,8 @@ class RigSignals:
             s_q, s_accel, s_alarm, s_enabled = self._published
             if q is not s_q or accel is not s_accel or alarm is not s_alarm \
                     or enabled is not s_enabled:
-                self._publish, self._published = self._publish_pin.for_args(
-                    (q, accel, alarm, enabled), v, self._index, q, accel, alarm, enabled, 0, 0,
-                    0)
+                _PUBLISH.bind(q=q, accel=accel, drive_alarm=alarm, enabled=enabled)
+                self._published = (q, accel, alarm, enabled)
             self._publish(v, self._index, q, accel, alarm, enabled, m.seq, m.lost_frames,
                           m.stale_frames)
             return
@@ -123,8 +133,8 @@ class RigSignals:
         v[self._i_stale] = getattr(m, "stale_frames", 0)
 
     def _complete(self, m) -> bool:
-        """Whether m has every array, each (2, 2) / (2,), so the compiled copy applies;
-        decided once per measurement type and kept."""
+        """Whether m has every array, each (2, 2) / (2,) of the compiled copy's kinds, so
+        that copy applies; decided once per measurement type and kept."""
         kind = type(m)
         if kind is not self._kind:
             self._kind = kind
@@ -132,7 +142,9 @@ class RigSignals:
                               for n in _MEASUREMENT_ARRAYS)
                           and all(hasattr(m, n) for n in ("seq", "lost_frames", "stale_frames"))
                           and m.q.shape == m.accel.shape == m.drive_alarm.shape == (2, 2)
-                          and m.enabled.shape == (2,))
+                          and m.enabled.shape == (2,)
+                          and _PUBLISH.accepts(q=m.q, accel=m.accel, drive_alarm=m.drive_alarm,
+                                               enabled=m.enabled))
         return self._fast
 
     def publish_tau(self, tau):
@@ -143,9 +155,9 @@ class RigSignals:
         anything else (torque_reason then says why, or that it is fine after all). One
         compiled call instead of torque_reason's check and publish_tau's copy."""
         if tau is not self._copied:
-            if type(tau) is not np.ndarray or tau.shape != (2, 2) or tau.dtype != np.float64:
+            if type(tau) is not np.ndarray or tau.shape != (2, 2) or not _COPY.accepts(src=tau):
                 return False
-            self._copy, (self._copied,) = self._copy_pin.for_args((tau,), self.tau, tau)
+            self._copied = tau
         return self._copy(self.tau, tau)
 
 

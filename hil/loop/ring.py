@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from drivers.compiled import Pinned
+from compiled.calls import FLOAT, INT, Kernel, array
 from hil.loop import shm
 from hil.loop.symbols import SymbolTable
 from hil.loop.trace_file import FLAG_HELD as FLAG_HELD  # the ring's records carry them
@@ -57,6 +57,13 @@ def _fill_record(data, i, tick, t, compute_us, lateness_us, flags, values):
         row[N_FIXED + 1 + k] = values[k]
 
 
+# _fill_record through its entry point (compiled.calls): int tick and flags, float times (an
+# int time is converted), the values only read.
+_FILL = Kernel(_fill_record, data=array("float64", 2), i=INT, tick=INT, t=FLOAT,
+               compute_us=FLOAT, lateness_us=FLOAT, flags=INT,
+               values=array("float64", 1, readonly=True))
+
+
 def _layout_offset(layout_len: int) -> int:
     return (HEADER_WORDS * 8 + layout_len + 63) // 64 * 64
 
@@ -76,9 +83,9 @@ class TraceRing:
         self.name = seg.name.lstrip("/") if seg is not None else None
         self._owner = owner
         self._next = int(header[H_HEAD])
-        # The record's body is copied by one compiled call (drivers.compiled: without
-        # numba's per-call dispatch, while publish is given the values it was pinned for).
-        self._fill_pin, self._values = Pinned(_fill_record), None
+        # The record's body is copied by one compiled call, bound to the ring's own rows;
+        # the values when new ones come.
+        self._fill, self._values = _FILL.bind(data=data), None
 
     @classmethod
     def create(cls, name: str, table: SymbolTable, capacity: int, period_s: float,
@@ -122,22 +129,20 @@ class TraceRing:
         # the function returns), a call's boundary is kept in order (TSO, module docstring).
         data[i, 0] = -1.0
         if values is not self._values:
-            self._pin_fill(values)
+            self._bind_fill(values)
         self._fill(data, i, tick, t, compute_us, lateness_us, flags, values)
         data[i, 0] = s
         self._header[H_HEAD] = s + 1
         self._next = s + 1
 
     def warmup(self, values: np.ndarray):
-        """Pin the record's compiled copy for these values (the loop's symbol table) without
-        writing a record: its first call in a tick would load it from numba's cache."""
-        for _ in range(2):  # the second sighting pins (drivers.compiled)
-            self._pin_fill(values)
+        """Bind the record's compiled copy to these values (the loop's symbol table) without
+        writing a record."""
+        self._bind_fill(values)
 
-    def _pin_fill(self, values: np.ndarray):
-        # pinned for int tick and flags, float times (an int time is converted)
-        self._fill, (self._values,) = self._fill_pin.for_args(
-            (values,), self.data, 0, 0, 0.0, 0.0, 0.0, 0, values)
+    def _bind_fill(self, values: np.ndarray):
+        _FILL.bind(values=values)
+        self._values = values
 
     @property
     def head(self) -> int:

@@ -13,13 +13,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.compiled import Pinned
+from compiled.calls import INT, Kernel, array
 from drivers.rig import ARMS
 from hil.maths.collision import LinkGeometry, arm_clearance, obstacle_clearance
 from hil.outcome import FaultCode
 from hil.safety import kernels as sk
 
 ADC_RAILS = (-32768, 32767)  # the 16-bit ADC's codes at negative / positive full scale
+
+# The compiled checks through their entry points (compiled.calls): tau is clamped in place,
+# everything else only read; the estimates may be views of an estimator's state.
+_READ = array("float64", 2, "A", readonly=True)
+_LIMIT = array("float64", 2, readonly=True)
+_CLAMP = Kernel(sk.clamp_command, tau=array("float64", 2), tau_max=_LIMIT)
+_MOTION = Kernel(sk.motion_fault, q=_READ, qd=_READ, ee=_READ, qd_max=_LIMIT, q_min=_LIMIT,
+                 q_max=_LIMIT, workspace=array("float64", 1, readonly=True))
+_ARMS = Kernel(arm_clearance, g=array("float64", 1, readonly=True), bases=_LIMIT, q=_READ,
+               seg=array("float64", 2))
+_MEASUREMENT = Kernel(sk.measurement_fault, enabled=array("bool", 1, readonly=True),
+                      drive_alarm=array("bool", 2, readonly=True), q=_READ)
+_RAIL = Kernel(sk.adc_at_rail, adc=array("int16", 1, readonly=True),
+               channels=array("int64", 1, readonly=True), low=INT, high=INT)
 
 
 @dataclass(frozen=True)
@@ -75,22 +89,21 @@ class SafetyMonitor:
         self.clamped = 0  # ticks where the command was clamped
         self.arm_clearance_m = math.inf
         self.obstacle_clearance_m = self._clear
-        # The command and motion checks without numba's per-call dispatch
-        # (drivers.compiled), while check is given the arrays they were pinned for.
-        self._clamp_pin, self._clamp = Pinned(sk.clamp_command), sk.clamp_command
-        self._motion_pin, self._motion_fault = Pinned(sk.motion_fault), sk.motion_fault
-        self._arms_pin, self._arm_clearance = Pinned(arm_clearance), arm_clearance
+        # The command and motion checks bound to the limits the monitor owns; the command,
+        # the angles and the estimates when new ones come.
+        self._clamp = _CLAMP.bind(tau_max=self._tau_max)
+        self._motion_fault = _MOTION.bind(qd_max=self._qd_max, q_min=self._q_min,
+                                          q_max=self._q_max, workspace=self._workspace)
+        self._arm_clearance = _ARMS.bind(g=self._g, bases=self._bases, seg=self._seg)
         self._inputs = (None,) * 4
 
-    def _pin_calls(self, tau, q, qd, ee):
-        """The compiled checks for these arrays: pinned once the same ones come twice."""
-        self._clamp, (w_tau,) = self._clamp_pin.for_args((tau,), tau, self._tau_max)
-        self._motion_fault, (w_q, _, _) = self._motion_pin.for_args(
-            (q, qd, ee), q, qd, ee, self._qd_max, self._q_min, self._q_max, self._workspace)
-        self._arm_clearance, (w_arms,) = self._arms_pin.for_args(
-            (q,), self._g, self._bases, q, self._seg)
-        pinned = w_tau is not None and w_q is not None and w_arms is not None
-        self._inputs = (tau, q, qd, ee) if pinned else (None,) * 4
+    def _bind_inputs(self, tau, q, qd, ee):
+        """The compiled checks given these arrays from now on (each refused when not of its
+        kind)."""
+        _CLAMP.bind(tau=tau)
+        _MOTION.bind(q=q, qd=qd, ee=ee)
+        _ARMS.bind(q=q)
+        self._inputs = (tau, q, qd, ee)
 
     def check(self, t: float, m, qd: np.ndarray, ee: np.ndarray,
               tau: np.ndarray) -> tuple[FaultCode, str] | None:
@@ -102,7 +115,7 @@ class SafetyMonitor:
         q = m.q
         s_tau, s_q, s_qd, s_ee = self._inputs
         if tau is not s_tau or q is not s_q or qd is not s_qd or ee is not s_ee:
-            self._pin_calls(tau, q, qd, ee)
+            self._bind_inputs(tau, q, qd, ee)
         clamped = self._clamp(tau, self._tau_max)
         if clamped < 0:
             return FaultCode.NAN_IN_COMMAND, f"tau = {tau.tolist()}"
@@ -114,12 +127,11 @@ class SafetyMonitor:
         none skipped by an earlier fault; nothing kept): their first calls in a tick would
         load them from numba's cache, some milliseconds each."""
         tau = np.zeros((2, 2))
-        for _ in range(2):  # the second call pins (drivers.compiled)
-            self._pin_calls(tau, m.q, qd, ee)
-            self._clamp(tau, self._tau_max)
-            self._motion_fault(m.q, qd, ee, self._qd_max, self._q_min, self._q_max,
-                               self._workspace)
-            self._arm_clearance(self._g, self._bases, m.q, self._seg)
+        self._bind_inputs(tau, m.q, qd, ee)
+        self._clamp(tau, self._tau_max)
+        self._motion_fault(m.q, qd, ee, self._qd_max, self._q_min, self._q_max,
+                           self._workspace)
+        self._arm_clearance(self._g, self._bases, m.q, self._seg)
         if self.rig is not None:
             self.rig.warmup(m)
         if len(self._obstacles):
@@ -186,10 +198,10 @@ class RigChecks:
             if j.drive == "cia402"}
         self._kind = None  # the measurement type last seen, and whether it is all arrays
         self._arrays = False
-        # measurement_fault without numba's per-call dispatch (drivers.compiled), while it
-        # is given the arrays it was pinned for.
-        self._fault_pin, self._measured = Pinned(sk.measurement_fault), (None,) * 3
-        self._rail_pin, self._railed = Pinned(sk.adc_at_rail), None
+        # The compiled checks through their entry points: the measurement's arrays and the
+        # frame's ADC codes bound when new ones come, the channels once.
+        self._measurement_fault, self._measured = _MEASUREMENT.entry, (None,) * 3
+        self._adc_at_rail, self._railed = _RAIL.bind(channels=self._adc), None
 
     def check(self, m) -> tuple[FaultCode, str] | None:
         """(code, detail) of the first failed check on measurement m, or None.
@@ -201,7 +213,7 @@ class RigChecks:
             enabled, alarm, q = m.enabled, m.drive_alarm, m.q
             s_enabled, s_alarm, s_q = self._measured
             if enabled is not s_enabled or alarm is not s_alarm or q is not s_q:
-                self._pin_measurement(enabled, alarm, q)
+                self._bind_measurement(enabled, alarm, q)
             code, a, j = self._measurement_fault(enabled, alarm, q)
             if code == sk.ENABLE_OPEN:
                 return FaultCode.ESTOP_INPUT, f"{ARMS[a]} enable input open (e-stop chain)"
@@ -236,30 +248,30 @@ class RigChecks:
             frame = getattr(self._io, "frame", None)
             adc = frame.adc if frame is not None else np.zeros(int(self._adc.max()) + 1,
                                                                dtype=np.int16)
-        for _ in range(2):  # the second call pins (drivers.compiled)
-            self._pin_measurement(m.enabled, m.drive_alarm, m.q)
-            self._measurement_fault(m.enabled, m.drive_alarm, m.q)
-            if adc is not None:
-                self._pin_adc(adc)
-                self._adc_at_rail(adc, self._adc, *ADC_RAILS)
+        self._bind_measurement(m.enabled, m.drive_alarm, m.q)
+        self._measurement_fault(m.enabled, m.drive_alarm, m.q)
+        if adc is not None:
+            self._bind_adc(adc)
+            self._adc_at_rail(adc, self._adc, *ADC_RAILS)
 
-    def _pin_measurement(self, enabled, alarm, q):
-        self._measurement_fault, self._measured = self._fault_pin.for_args(
-            (enabled, alarm, q), enabled, alarm, q)
+    def _bind_measurement(self, enabled, alarm, q):
+        _MEASUREMENT.bind(enabled=enabled, drive_alarm=alarm, q=q)
+        self._measured = (enabled, alarm, q)
 
-    def _pin_adc(self, adc):
-        self._adc_at_rail, (self._railed,) = self._rail_pin.for_args(
-            (adc,), adc, self._adc, *ADC_RAILS)
+    def _bind_adc(self, adc):
+        _RAIL.bind(adc=adc)
+        self._railed = adc
 
     def _all_arrays(self, m) -> bool:
-        """Whether m's enabled, drive_alarm and q are arrays of (2,), (2, 2), (2, 2); decided
-        once per measurement type."""
+        """Whether m's enabled, drive_alarm and q are arrays of (2,), (2, 2), (2, 2) of the
+        compiled check's kinds; decided once per measurement type."""
         kind = type(m)
         if kind is not self._kind:
             self._kind = kind
             en, alarm, q = (getattr(m, n, None) for n in ("enabled", "drive_alarm", "q"))
             self._arrays = (all(isinstance(x, np.ndarray) for x in (en, alarm, q))
-                            and en.shape == (2,) and alarm.shape == q.shape == (2, 2))
+                            and en.shape == (2,) and alarm.shape == q.shape == (2, 2)
+                            and _MEASUREMENT.accepts(enabled=en, drive_alarm=alarm, q=q))
         return self._arrays
 
     def _alarm_detail(self, a, j) -> str:
@@ -316,7 +328,7 @@ class RigChecks:
             return None
         adc = frame.adc
         if adc is not self._railed:  # the same array every tick in lockstep
-            self._pin_adc(adc)
+            self._bind_adc(adc)
         ch = self._adc_at_rail(adc, self._adc, *ADC_RAILS)
         if ch >= 0:
             return FaultCode.SENSOR_SATURATED, f"ADC channel {ch} at full scale ({frame.adc[ch]})"
