@@ -4,10 +4,11 @@
 
 Prints the cost of one call (ns, best of seven rounds) of trivial numba kernels taking 1, 5
 and 10 float64 arrays, and 5 floats: through numba's dispatcher, which types every argument
-on every call, and through the entry point drivers.compiled.Pinned hands out (pinned once for
-the same arrays); then a block's call both ways (the pinned one: identity checks, then the
-entry point) and the cost of `Pinned.for_args` given new arrays (the miss that a caller
-passing new arrays every call pays). An empty Python function call is the floor beside them.
+on every call, and through the entry point of a compiled.calls.Kernel (compiled once for the
+declared kinds); then a block's call both ways (the bound one: identity checks of its
+outside arrays, then the entry point) and the cost of `Kernel.bind` given a new array (the
+kind check that a caller passing new arrays every call pays, per array). An empty Python
+function call is the floor beside them.
 """
 
 import argparse
@@ -20,7 +21,7 @@ from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.compiled import Pinned  # noqa: E402
+from compiled.calls import FLOAT, Kernel, array  # noqa: E402
 
 
 # The arguments are unboxed whether or not the kernel reads them.
@@ -53,11 +54,12 @@ def best_ns(fn, args, calls: int) -> float:
     return best
 
 
-def pinned(kernel, args):
-    pin = Pinned(kernel)
-    pin.for_args(args, *args)
-    entry, _ = pin.for_args(args, *args)
-    return entry
+def bound(kernel, args):
+    """The kernel's entry point for the kinds of args (float64 1-D arrays or floats)."""
+    names = kernel.py_func.__code__.co_varnames[:len(args)]
+    kinds = [array("float64", 1) if isinstance(a, np.ndarray) else FLOAT for a in args]
+    k = Kernel(kernel, **dict(zip(names, kinds, strict=True)))
+    return k, k.bind(**dict(zip(names, args, strict=True)))
 
 
 def main(argv=None) -> int:
@@ -73,13 +75,13 @@ def main(argv=None) -> int:
     for name, kernel, args in cases:
         kernel(*args)
         print(f"{name:<12}{best_ns(kernel, args, n):>12.0f}"
-              f"{best_ns(pinned(kernel, args), args, n):>13.0f}")
+              f"{best_ns(bound(kernel, args)[1], args, n):>13.0f}")
 
-    entry = pinned(five, arrays[:5])
+    kernel, entry = bound(five, arrays[:5])
     a, b, c, d, e = arrays[:5]
     seen = (a, b, c)
 
-    def block_pinned():  # a block's pattern: its three outside arrays recognised, then call
+    def block_bound():  # a block's pattern: its three outside arrays recognised, then call
         s_a, s_b, s_c = seen
         if a is not s_a or b is not s_b or c is not s_c:
             raise AssertionError
@@ -89,16 +91,10 @@ def main(argv=None) -> int:
         return five(a, b, c, d, e)
 
     print(f"a block's call of a 5-array kernel: {best_ns(block_dispatched, (), n):.0f} ns "
-          f"through the dispatcher, {best_ns(block_pinned, (), n):.0f} ns pinned (3 arrays "
+          f"through the dispatcher, {best_ns(block_bound, (), n):.0f} ns bound (3 arrays "
           f"recognised by identity)")
-    pin = Pinned(five)
-    other = np.zeros(4)
-
-    def miss():  # a caller that alternates arrays: for_args gives the dispatcher each time
-        pin.for_args((a, b), a, b, c, d, e)
-        pin.for_args((a, other), a, other, c, d, e)
-
-    print(f"Pinned.for_args given new arrays (the miss): {best_ns(miss, (), n // 2) / 2:.0f} ns")
+    print(f"Kernel.bind of one new array (its kind checked): "
+          f"{best_ns(lambda: kernel.bind(b=b), (), n):.0f} ns")
     return 0
 
 

@@ -48,29 +48,32 @@ def _kind(value) -> str:
         return type(value).__name__
 
 
-def _accepts(kind, value) -> bool:
-    """Whether the entry point compiled for `kind` reads value as it is."""
+def _test(kind):
+    """value -> whether the entry point compiled for `kind` reads value as it is."""
     if isinstance(kind, types.Array):
-        if type(value) is not np.ndarray or value.ndim != kind.ndim:
-            return False
-        f = value.flags
-        return (value.dtype == kind.dtype.name
-                and (kind.layout == "A" or (f.c_contiguous if kind.layout == "C"
-                                            else f.f_contiguous))
-                and (not kind.mutable or f.writeable) and (not kind.aligned or f.aligned))
+        dtype, ndim, layout = np.dtype(kind.dtype.name), kind.ndim, kind.layout
+        mutable, aligned = kind.mutable, kind.aligned
+
+        def test(value):
+            if type(value) is not np.ndarray or value.ndim != ndim or value.dtype != dtype:
+                return False
+            f = value.flags
+            return ((layout == "A" or (f.c_contiguous if layout == "C" else f.f_contiguous))
+                    and (f.writeable or not mutable) and (f.aligned or not aligned))
+        return test
     if isinstance(kind, types.Boolean):
-        return isinstance(value, bool | np.bool_)
+        return lambda value: isinstance(value, bool | np.bool_)
     if isinstance(kind, types.Integer):
-        return isinstance(value, int | np.integer)
+        return lambda value: isinstance(value, int | np.integer)
     if isinstance(kind, types.Float):
-        return isinstance(value, int | float | np.integer | np.floating)
-    return typeof(value) == kind
+        return lambda value: isinstance(value, int | float | np.integer | np.floating)
+    return lambda value: typeof(value) == kind
 
 
 class Kernel:
     """A numba kernel with the declared kind of each argument, by parameter name."""
 
-    __slots__ = ("dispatcher", "kinds", "_entry")
+    __slots__ = ("dispatcher", "kinds", "_tests", "_entry")
 
     def __init__(self, dispatcher, **kinds):
         params = list(inspect.signature(dispatcher.py_func).parameters)
@@ -79,6 +82,7 @@ class Kernel:
                             f"are {params}")
         self.dispatcher = dispatcher
         self.kinds = kinds
+        self._tests = {name: _test(kind) for name, kind in kinds.items()}
         self._entry = None
 
     @property
@@ -91,15 +95,15 @@ class Kernel:
 
     def accepts(self, **args) -> bool:
         """Whether each of args (by parameter name) is of its declared kind."""
-        return all(_accepts(self.kinds[name], value) for name, value in args.items())
+        return all(self._tests[name](value) for name, value in args.items())
 
     def bind(self, **args):
         """The entry point, each of args (by parameter name: the block's own arrays once, an
         outside one when it first comes) refused with a TypeError when not of its declared
         kind."""
+        tests = self._tests
         for name, value in args.items():
-            kind = self.kinds[name]
-            if not _accepts(kind, value):
+            if not tests[name](value):
                 raise TypeError(f"{self.dispatcher.__name__}: argument {name} is "
-                                f"{_kind(value)}, expected {kind}")
-        return self.entry
+                                f"{_kind(value)}, expected {self.kinds[name]}")
+        return self._entry or self.entry

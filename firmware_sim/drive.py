@@ -68,8 +68,8 @@ RAISED_BITS = 3  # bits per drive when a whole table's raised alarms are packed 
 
 
 # -- the rules, compiled (every helper is inlined into the stand-in's tick) -----------------
-# Numba's disk cache checks only the cached function's own file: after editing these, delete
-# firmware_sim/__pycache__/*.nb? (or touch board.py), or board.tick_kernel runs the old rules.
+# Editing these recompiles board.tick_kernel (numba's cache keyed by what it reaches:
+# compiled.cache).
 @njit(cache=True, error_model="numpy", inline="always")
 def _clamp(x, lo, hi):
     """max(lo, min(hi, x)) as Python evaluates it, signed zeros included (bit-for-bit the

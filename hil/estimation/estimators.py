@@ -96,8 +96,8 @@ def publish(values, sd, acc, kx, kxp, knis, dx, dxp, dnis, feed):
 # the estimators' attributes become views into the buffer, bank_step takes the same views
 # (hil.control.packed.field). The estimators' per-tick functions are compiled into bank_step
 # (inline="always"): called, each array view they take costs a reference count update.
-# Numba's cache checks only this file: after editing one of them, delete
-# hil/estimation/__pycache__/*.nb? (and hil/__pycache__, hil/control/__pycache__).
+# Editing one of them recompiles bank_step (numba's cache keyed by what it reaches:
+# compiled.cache).
 def state_fields(n):
     """The packed layout for n arms (see bank_step, which reads it in this order)."""
     return (("second_difference", "_q", (n, 2, 2)), ("second_difference", "_count", (1,)),
