@@ -241,7 +241,7 @@ def measure_compute(n: int) -> dict:
     sq, sa, st = smooth_inputs(n, PERIOD_S)
     # Each tick's inputs are copied (untimed) into the same arrays, as the loop's are: RigIO
     # converts every frame into its measurement's arrays in place, so the blocks' compiled
-    # calls stay pinned (drivers.compiled). "full_stack.new_arrays" is given new arrays
+    # calls stay bound (compiled.calls). "full_stack.new_arrays" is given new arrays
     # every call (views of the recording), as a caller replaying data might.
     q_in, qd_in, qdd_in, tau_in, tau_safe = (np.zeros((2, 2)) for _ in range(5))
     m_in, m_new = Measurement(), Measurement()
