@@ -9,7 +9,9 @@
 Importing this package (hil, drivers and firmware_sim import it first, in their
 `__init__`) puts the cache locators of `compiled.cache` in NUMBA_CACHE_LOCATOR_CLASSES,
 numba's setting for them, before any kernel of the project is decorated; numba itself is
-not imported here (hil.client's lab scripts import hil without needing it).
+not imported here (hil.client's lab scripts import hil without needing it). The setting is
+an environment variable, so the processes a run starts (the loop child, `hil sim`, sweep
+workers) inherit it; each of them must be able to import this package, as they do.
 """
 
 import os

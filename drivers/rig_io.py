@@ -97,6 +97,7 @@ _CONVERT = Kernel(convert_kernel, counters=array("uint32", 1, readonly=True),
                   drive_counts=array("int64", 1), joints=_F2, encoders=_F2, accels=_F2, q=_F2,
                   accel=_F2, drive_alarm=array("bool", 2), enabled=array("bool", 1))
 
+
 class RigIO(RigInterface):
     """Both arms through one I/O board, one drive chain and, for joints on CiA-402 drives,
     one CAN network (drivers.cia402.Cia402Chain); a context manager that closes them."""
