@@ -97,6 +97,16 @@ class Kernel:
         """Whether each of args (by parameter name) is of its declared kind."""
         return all(self._tests[name](value) for name, value in args.items())
 
+    def rebind(self, names: tuple, seen: tuple, args: tuple) -> tuple:
+        """args (of the parameters `names`, in order) once each that is not the very object
+        of `seen` at its place has been checked as by `bind`: what a block passes, new
+        outside arrays among them, and keeps as `seen` for the next call."""
+        tests = self._tests
+        for name, old, value in zip(names, seen, args, strict=True):
+            if value is not old and not tests[name](value):
+                self.bind(**{name: value})
+        return args
+
     def bind(self, **args):
         """The entry point, each of args (by parameter name: the block's own arrays once, an
         outside one when it first comes) refused with a TypeError when not of its declared

@@ -133,3 +133,13 @@ def test_observer_reads_a_strided_acceleration_view():
         qdd_c[...] = rng.normal(size=(2, 2))
         np.testing.assert_array_equal(a.update(q, view, qdd_c),
                                       b.update(q.copy(), view.copy(), qdd_c.copy()))
+
+
+def test_rebind_checks_each_new_object_and_refuses_one_of_another_kind():
+    k = _kernel("C")
+    a, out = np.ones((2, 2)), np.zeros(1)
+    seen = k.rebind(("a", "out"), (None, None), (a, out))
+    assert seen == (a, out)
+    b = np.ones((2, 2), dtype=np.float32)
+    with pytest.raises(TypeError, match=r"argument a is array\(float32, 2d, C\)"):
+        k.rebind(("a", "out"), seen, (b, out))

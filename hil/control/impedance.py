@@ -245,6 +245,7 @@ def _per_arm(value, name):
 # The laws through their entry points (compiled.calls): the inputs are only read, in any
 # layout (the estimators' outputs are views).
 _INPUT = array("float64", 2, "A", readonly=True)
+_INPUTS = ("comp", "q", "qd", "x_d", "xd_d", "f_ext", "f_v")
 
 
 def _law(update) -> Kernel:
@@ -296,9 +297,8 @@ class ImpedanceController:
         s_c, s_q, s_qd, s_x, s_xd, s_f, s_fv = self._inputs
         if (q is not s_q or qd is not s_qd or x_d is not s_x or xd_d is not s_xd
                 or f_ext is not s_f or f_v is not s_fv or comp is not s_c):
-            type(self).kernel.bind(comp=comp, q=q, qd=qd, x_d=x_d, xd_d=xd_d, f_ext=f_ext,
-                                   f_v=f_v)
-            self._inputs = (comp, q, qd, x_d, xd_d, f_ext, f_v)
+            self._inputs = type(self).kernel.rebind(_INPUTS, self._inputs,
+                                                    (comp, q, qd, x_d, xd_d, f_ext, f_v))
         self._kernel(self._state, comp, q, qd, x_d, xd_d, f_ext, f_v)
         return self.tau
 

@@ -119,6 +119,7 @@ _INPUT = array("float64", 2, "A", readonly=True)
 _UPDATE = Kernel(observer_update, s=array("float64", 1),
                  comp=array("float64", 1, readonly=True), gain=FLOAT, predict=BOOL, q=_INPUT,
                  qdd_meas=_INPUT, qdd_c=_INPUT, dt=FLOAT, period=FLOAT)
+_INPUTS = ("comp", "q", "qdd_meas", "qdd_c")
 
 
 class PerturbationObserver:
@@ -168,8 +169,7 @@ class PerturbationObserver:
         comp = self.comp  # an attribute others may replace (hil.experiment.controller)
         s_comp, s_q, s_meas, s_qdd_c = self._inputs
         if q is not s_q or qdd_meas is not s_meas or qdd_c is not s_qdd_c or comp is not s_comp:
-            _UPDATE.bind(comp=comp, q=q, qdd_meas=qdd_meas, qdd_c=qdd_c)
-            self._inputs = (comp, q, qdd_meas, qdd_c)
+            self._inputs = _UPDATE.rebind(_INPUTS, self._inputs, (comp, q, qdd_meas, qdd_c))
         self._update(self._state, comp, self.gain, self.predictor, q, qdd_meas, qdd_c, dt,
                      self.period_s)
         return self.tau

@@ -314,8 +314,8 @@ class EstimatorBank:
         dt = self.period_s if dt_s is None else float(dt_s)
         seen_q, seen_accel, seen_tau = self._inputs
         if q is not seen_q or accel is not seen_accel or tau_applied is not seen_tau:
-            _STEP.bind(q=q, accel=accel, tau=tau_applied)
-            self._inputs = (q, accel, tau_applied)
+            self._inputs = _STEP.rebind(("q", "accel", "tau"), self._inputs,
+                                        (q, accel, tau_applied))
         self._bank_step(self._state, self._offsets, self.values, q, accel, tau_applied,
                         self.period_s, self.feed, dt)
         if self.identifier is not None:

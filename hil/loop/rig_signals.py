@@ -111,8 +111,8 @@ class RigSignals:
             s_q, s_accel, s_alarm, s_enabled = self._published
             if q is not s_q or accel is not s_accel or alarm is not s_alarm \
                     or enabled is not s_enabled:
-                _PUBLISH.bind(q=q, accel=accel, drive_alarm=alarm, enabled=enabled)
-                self._published = (q, accel, alarm, enabled)
+                self._published = _PUBLISH.rebind(("q", "accel", "drive_alarm", "enabled"),
+                                                  self._published, (q, accel, alarm, enabled))
             self._publish(v, self._index, q, accel, alarm, enabled, m.seq, m.lost_frames,
                           m.stale_frames)
             return

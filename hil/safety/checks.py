@@ -98,11 +98,14 @@ class SafetyMonitor:
         self._inputs = (None,) * 4
 
     def _bind_inputs(self, tau, q, qd, ee):
-        """The compiled checks given these arrays from now on (each refused when not of its
-        kind)."""
-        _CLAMP.bind(tau=tau)
-        _MOTION.bind(q=q, qd=qd, ee=ee)
-        _ARMS.bind(q=q)
+        """The compiled checks given these arrays from now on (each new one refused when not
+        of its kind)."""
+        s_tau, s_q, s_qd, s_ee = self._inputs
+        if tau is not s_tau:
+            _CLAMP.bind(tau=tau)
+        if q is not s_q:
+            _ARMS.bind(q=q)
+        _MOTION.rebind(("q", "qd", "ee"), (s_q, s_qd, s_ee), (q, qd, ee))
         self._inputs = (tau, q, qd, ee)
 
     def check(self, t: float, m, qd: np.ndarray, ee: np.ndarray,
@@ -255,8 +258,8 @@ class RigChecks:
             self._adc_at_rail(adc, self._adc, *ADC_RAILS)
 
     def _bind_measurement(self, enabled, alarm, q):
-        _MEASUREMENT.bind(enabled=enabled, drive_alarm=alarm, q=q)
-        self._measured = (enabled, alarm, q)
+        self._measured = _MEASUREMENT.rebind(("enabled", "drive_alarm", "q"), self._measured,
+                                             (enabled, alarm, q))
 
     def _bind_adc(self, adc):
         _RAIL.bind(adc=adc)
