@@ -2,16 +2,18 @@
 
 A call from Python into a numba function goes through its dispatcher, which types every
 argument and picks a compilation on every call, on top of unboxing them (the cost:
-docs/bench.md, "Pinned calls"). A tick makes a dozen such calls. A `Kernel` declares the
-kind of each of its kernel's arguments (dtype, number of dimensions, layout, writable; a
-scalar's type), is compiled once for them and called through that compilation's entry
-point (what `Dispatcher.compile` returns), which only unboxes.
+docs/bench.md, "The second round of lockstep speed work"). A tick makes a dozen such calls.
+A `Kernel` declares the kind of each of its kernel's arguments (dtype, number of
+dimensions, layout, writable; a scalar's type), is compiled once for them and called
+through that compilation's entry point (what `Dispatcher.compile` returns), which only
+unboxes (docs/bench.md, "Compiled calls").
 
 The entry point trusts its arguments: numba checks an array's item size, not its dtype,
 number of dimensions or layout, so an array of another kind would be misread. Every
 argument is therefore checked against its declared kind when it is bound (`bind`):
 a block binds the arrays it owns once, at its construction or its `bind`, and an array
-from outside when it first comes (recognised by identity from then on); an argument of
+from outside when it first comes (`rebind`: recognised by identity from then on, the block
+keeping a reference to it so that no other array can take its place); an argument of
 another kind is refused with a TypeError naming it, its kind and the declared one. numpy
 cannot change an array's kind in place except by assigning `.shape` / `.dtype`, `resize()`
 or `flags.writeable`; an array so changed must not be passed again to a block that has

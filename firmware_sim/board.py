@@ -374,7 +374,7 @@ class StandIn:
         self._frame()
         # tick_kernel through the entry point of its one compilation: every argument is the
         # stand-in's own, of a kind fixed here, so numba's per-call dispatch (typing twelve
-        # arguments every tick) is not needed (docs/bench.md, "Pinned calls").
+        # arguments every tick) is not needed (docs/bench.md, "Compiled calls").
         n = self.plant.substeps(period_s)
         self._tick_kernel = tick_kernel.compile(tuple(typeof(a) for a in (
             self.plant.record, self._board, 0, 0.0, n, self.plant.history(n), self._noise, 0,
