@@ -9,6 +9,7 @@ import { runRow } from "./history.js";
 import { Overlay } from "./overlay.js";
 import { ParamGroup } from "./params.js";
 import { TracePlot } from "./plots.js";
+import { JOINT_CHANNELS, RigPanel } from "./rig.js";
 import { setupEditor } from "./setup_form.js";
 import { openStream } from "./stream.js";
 import { XY_CHANNELS, XYView } from "./xy.js";
@@ -35,6 +36,22 @@ hc.captures = new Captures({
   channels: $("cap-channels"), arm: $("cap-arm"), state: $("cap-state"),
   plot: $("capture-plot"),
 }, show, () => hc.run);
+hc.rig = new RigPanel({
+  kind: $("rig-kind"), homed: $("rig-homed"), calibration: $("rig-calibration"),
+  session: $("rig-session"), motion: $("rig-motion"), run: $("rig-run"), last: $("rig-last"),
+  drives: $("rig-drives"), joints: $("rig-joints"), truthHead: $("rig-truth-head"),
+  truth: $("rig-truth"), setup: $("rig-setup"), home: $("rig-home"),
+  calibrate: $("rig-calibrate"), op: $("rig-op"), jogSpeed: $("jog-speed"),
+  jogButtons: [...document.querySelectorAll("button.jog")], jogState: $("jog-state"),
+  moveForm: $("move-form"), moveBy: $("move-by"), moveFill: $("move-fill"),
+  moveGo: $("move-go"), moveSpeed: $("move-speed"), moveTorque: $("move-torque"),
+  moveError: $("move-error"), moveState: $("move-state"),
+  move: Object.fromEntries(["left", "right"].map((arm) => [arm, {
+    inputs: [$(`move-${arm}-0`), $(`move-${arm}-1`)],
+    labels: [...$(`move-${arm}`).querySelectorAll(".move-unit")],
+    error: $(`move-${arm}`).querySelector(".field-error"),
+  }])),
+}, show, hc.xy);
 window.hilConsole = hc;  // the page's state, for the lab's own scripts and the tests
 
 function show(text) {
@@ -217,15 +234,17 @@ function closeStream() {
   }
 }
 
-// (Re)opens the run's stream for every plot's channels and the XY view's, from the run's
-// first tick: the plots and the XY view are refilled from the replay, then go on live.
+// (Re)opens the run's stream for every plot's channels and the XY view's (the paths and the
+// arms' joint angles), from the run's first tick: the plots and the XY view are refilled from
+// the replay, then go on live.
 async function restartStream() {
   closeStream();
   const mine = generation;
   const run = hc.run;
   const known = new Set(hc.symbols.map((s) => s.name));
+  const drawn = [...XY_CHANNELS, ...JOINT_CHANNELS].filter((n) => known.has(n));
   const names = [...new Set([...hc.plots.flatMap((p) => p.channels.map((c) => c.name)),
-                             ...XY_CHANNELS.filter((n) => known.has(n))])];
+                             ...drawn])];
   hc.plots.forEach((p) => p.clear());
   hc.xy.clear();
   hc.stream = { state: "opening", samples: 0, lost: 0, end: null, channels: names };
@@ -254,6 +273,10 @@ async function restartStream() {
       for (const plot of hc.plots) plot.append(t, plot.channels.map((c) => column(c.name)));
       if (index("left.x") >= 0) hc.xy.append("left", column("left.x"), column("left.y"));
       if (index("right.x") >= 0) hc.xy.append("right", column("right.x"), column("right.y"));
+      if (f.n && JOINT_CHANNELS.every((n) => index(n) >= 0)) {  // the arms at the last tick
+        const last = (f.n - 1) * width;
+        hc.rig.streamed(JOINT_CHANNELS.map((n) => f.rows[last + 1 + index(n)]), f.rows[last]);
+      }
       hc.stream.samples += f.n;
       hc.stream.lost = f.lost;
     },

@@ -3,6 +3,7 @@
 // Equal scales on both axes; the frame fits what there is to draw.
 
 const ARMS = { left: "#1f77b4", right: "#d62728" };
+const ARM_LINKS = { left: "rgba(31, 119, 180, 0.35)", right: "rgba(214, 39, 40, 0.35)" };
 export const XY_CHANNELS = ["left.x", "left.y", "right.x", "right.y"];
 const MARGIN_PX = 24;
 
@@ -21,6 +22,8 @@ export class XYView {
     this.clear();
     this.targets = { left: [], right: [] };
     this.obstacles = [];
+    this.arms = null;  // {arm: [base, elbow, end-effector]} ([x m, y m] each), as drawn
+    this.armsLabel = "";
   }
 
   clear() {
@@ -48,12 +51,23 @@ export class XYView {
     this.dirty = true;
   }
 
+  // Both arms' points (web/rig.js armPoints) and what they were drawn from; kept through a
+  // clear(): the arms stand somewhere whether or not a path is drawn.
+  setArms(arms, label) {
+    this.arms = arms;
+    this.armsLabel = label;
+    this.dirty = true;
+  }
+
   bounds() {
     const xs = [], ys = [];
     for (const arm of ["left", "right"]) {
       const p = this.paths[arm];
       if (p.x.length) { xs.push(...range(p.x)); ys.push(...range(p.y)); }
       for (const [x, y] of this.targets[arm]) { xs.push(x); ys.push(y); }
+    }
+    for (const points of Object.values(this.arms || {})) {
+      for (const [x, y] of points) { xs.push(x); ys.push(y); }
     }
     for (const o of this.obstacles) {
       const r = Math.max(o.radius, o.influence);
@@ -90,6 +104,20 @@ export class XYView {
               2 * Math.PI);
       ctx.fill();
     }
+    for (const [arm, points] of Object.entries(this.arms || {})) {
+      ctx.strokeStyle = ARM_LINKS[arm];
+      ctx.lineWidth = 5;
+      ctx.lineCap = "round";
+      ctx.beginPath();
+      points.forEach(([x, y], i) => (i ? ctx.lineTo(px(x), py(y)) : ctx.moveTo(px(x), py(y))));
+      ctx.stroke();
+      ctx.lineCap = "butt";
+      ctx.fillStyle = "#333";
+      ctx.fillRect(px(points[0][0]) - 4, py(points[0][1]) - 4, 8, 8);  // the shoulder's base
+      ctx.beginPath();
+      ctx.arc(px(points[1][0]), py(points[1][1]), 3, 0, 2 * Math.PI);  // the elbow
+      ctx.fill();
+    }
     for (const [arm, colour] of Object.entries(ARMS)) {
       const p = this.paths[arm];
       ctx.strokeStyle = colour;
@@ -111,5 +139,6 @@ export class XYView {
     ctx.fillStyle = "#555";
     ctx.font = "12px system-ui, sans-serif";
     ctx.fillText(`${(span * 100).toFixed(1)} cm across; x: targets`, 6, height - 6);
+    if (this.arms) ctx.fillText(this.armsLabel, 6, 14);
   }
 }
