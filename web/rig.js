@@ -153,7 +153,7 @@ export class RigPanel {
       if (truth) cell(row, angle(at(truth.q)));
       return row;
     }));
-    e.truth.textContent = truth ? `ground truth: ${truth.note} at t = ${fmt(truth.t, 3)} s` : "";
+    e.truth.textContent = truth ? `stand-in: ${truth.note}, at t = ${fmt(truth.t, 3)} s` : "";
   }
 
   // -- operations ---------------------------------------------------------------------------
