@@ -3,17 +3,30 @@ sim` (its own `hil sim` process), judged against the stand-in's own plant state 
 `standin`, the ground truth): unhomed shown and a move refused for it, homing from the page; a
 jog held on the + button (pointer) and on a key moves the joint and its release stops it; the
 arms drawn in the XY view are the forward kinematics of the status the page drew them from; a
-move out of reach refused at its field. Fixtures and helpers: tests/console_browser.py."""
+move out of reach refused at its field; the panel's tab order; during a run the arms follow
+the streamed angles, the trace's. Fixtures and helpers: tests/console_browser.py."""
 
 import math
 import threading
 import time
+from pathlib import Path
 
 import console_browser as cb
 import numpy as np
 import pytest
-from console_browser import SETUP, TOML, allow_refusals, open_console, screenshots, wait_js
+from console_browser import (
+    ENDED,
+    SETUP,
+    TOML,
+    allow_refusals,
+    open_console,
+    screenshots,
+    start_from_page,
+    wait_js,
+)
 from service_process import Service
+
+from hil.loop.trace_file import load_trace
 
 browser, page = cb.browser, cb.page  # the shared fixtures; `service` is this module's own
 pytestmark = pytest.mark.timeout(900)
@@ -234,3 +247,38 @@ def test_a_move_out_of_reach_is_refused_at_its_field(page, service):
     page.fill("#move-right-1", "")
     page.click("#move-go")
     assert "two numbers" in field.text_content()
+
+
+def test_tab_reaches_every_rig_control_in_order(page, service):
+    open_rig(page, service)
+    controls = page.evaluate("""() => [...document.querySelectorAll(
+        '#rig button, #rig input, #rig select')].map((e) => e.id)""")
+    page.focus("#save-notes")  # the run's last control, before the rig panel
+    reached = []
+    for _ in controls:
+        page.keyboard.press("Tab")
+        reached.append(page.evaluate("document.activeElement.id"))
+    assert reached == controls
+
+
+def test_during_a_run_the_arms_follow_the_streamed_angles(page, service):
+    """A run on the sim rig from the page: the arms are drawn from the streamed left.q1 ...
+    right.q2, which are the trace's at the tick they were drawn for."""
+    homed(service)
+    open_rig(page, service)
+    run_id = start_from_page(page, service, 3.0)
+    wait_js(page, f"{RIG}.pose && {RIG}.pose.source === 'stream'", timeout_s=120)
+    got = page.evaluate(f"({{pose: {RIG}.pose, status: {RIG}.status, "
+                        f"arms: window.hilConsole.xy.arms}})")
+    assert got["status"]["run"] is not None
+    geometry = got["status"]["geometry"]["arms"]
+    for a, arm in enumerate(("left", "right")):
+        g = geometry[arm]
+        want = fk_by_hand(g["base"], g["link_lengths_m"], got["pose"]["q"][a])
+        np.testing.assert_allclose(got["arms"][arm], want, rtol=0, atol=1e-6, err_msg=arm)
+    run = service.wait_run(run_id, ENDED, timeout_s=120)
+    trace = load_trace(str(Path(run["run_dir"]) / "trace.htr"))
+    at = int(np.searchsorted(trace["tick"], got["pose"]["tick"]))
+    assert trace["tick"][at] == got["pose"]["tick"]
+    for a, arm in enumerate(("left", "right")):
+        assert got["pose"]["q"][a] == [trace[f"{arm}.q1"][at], trace[f"{arm}.q2"][at]], arm
