@@ -3,8 +3,9 @@ sim` (its own `hil sim` process), judged against the stand-in's own plant state 
 `standin`, the ground truth): unhomed shown and a move refused for it, homing from the page; a
 jog held on the + button (pointer) and on a key moves the joint and its release stops it; the
 arms drawn in the XY view are the forward kinematics of the status the page drew them from; a
-move out of reach refused at its field; the panel's tab order; during a run the arms follow
-the streamed angles, the trace's. Fixtures and helpers: tests/console_browser.py."""
+move to joint angles arrives and one out of reach is refused at its field; the panel's tab
+order; during a run the arms follow the streamed angles, the trace's. Fixtures and helpers:
+tests/console_browser.py."""
 
 import math
 import threading
@@ -282,3 +283,37 @@ def test_during_a_run_the_arms_follow_the_streamed_angles(page, service):
     assert trace["tick"][at] == got["pose"]["tick"]
     for a, arm in enumerate(("left", "right")):
         assert got["pose"]["q"][a] == [trace[f"{arm}.q1"][at], trace[f"{arm}.q2"][at]], arm
+
+
+def test_a_move_to_joint_angles_from_the_page(page, service):
+    """The form filled from the measured pose, left.q1 0.15 rad further: the stand-in's own
+    left.q1 arrives there, the other joints hold. Tried again only when the rig session ended
+    under the move."""
+    homed(service)
+    open_rig(page, service)
+    page.select_option("#move-by", "q")
+    for _ in range(3):
+        running_session(page, service)
+        wait_js(page, f"{RIG}.pose && {RIG}.pose.source === 'rig status'")
+        page.click("#move-fill")
+        start = truth(service)
+        goal = float(page.input_value("#move-left-0")) + 0.15
+        page.fill("#move-left-0", f"{goal:.4f}")
+        with SessionWatch(service) as watch:
+            page.click("#move-go")
+            wait_js(page, "document.getElementById('move-state').textContent"
+                          ".startsWith('moving at tick')", timeout_s=60)
+            end = time.monotonic() + 30
+            while time.monotonic() < end and not watch.ended:
+                now = truth(service)
+                if abs(now[LEFT_Q1] - goal) < 5e-3:
+                    break
+                time.sleep(0.1)
+        if not watch.ended:
+            assert abs(now[LEFT_Q1] - goal) < 5e-3, (now, goal)
+            np.testing.assert_allclose(now[[0, 1, 1], [1, 0, 1]], start[[0, 1, 1], [1, 0, 1]],
+                                       atol=0.01)
+            assert page.locator("#move-error").text_content() == ""
+            return
+        assert all(any(s in e for s in STALLS) for e in watch.ended), watch.ended
+    raise AssertionError(f"the rig session ended under every move: {watch.ended}")
