@@ -70,7 +70,8 @@ class RigSession:
             if state == RunState.ARMED:
                 reply = self.loop.client().request("start", timeout=30)
                 if reply.get("ok") and self.loop.wait_state(
-                        (RunState.RUNNING,), timeout=10) == RunState.RUNNING:
+                        (RunState.RUNNING,), timeout=10) == RunState.RUNNING \
+                        and self._first_tick(timeout_s=10):
                     self.report = json.loads(paths["configure.json"].read_text())
                     return self.report
         except (RuntimeError, TimeoutError) as exc:
@@ -78,6 +79,16 @@ class RigSession:
             raise RuntimeError(f"the rig session did not start: {exc}") from None
         self.close()
         raise RuntimeError("the rig session did not start: " + self.end_reason())
+
+    def _first_tick(self, timeout_s: float) -> bool:
+        """Wait until tick 0 has published its measurement (`loop.tick` past 0), so that the
+        first pose read is the rig's, not the table's zeros; False if the loop ended first."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and self.alive:
+            if self.loop.symbols.get("loop.tick") >= 1:
+                return True
+            time.sleep(0.001)
+        return False
 
     def end_reason(self) -> str:
         """How the loop ended, from its result: the fault and its detail, or its state."""
