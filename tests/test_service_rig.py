@@ -164,6 +164,9 @@ def test_a_move_to_an_end_effector_position(sim_service, homed):
     assert http.get("/api/rig").json()["session"]["motion"] == "holding"
     far = http.post("/api/rig/move", headers=auth, json={"x": {"right": [0.9, 0.0]}})
     assert far.status_code == 422 and far.json()["field"] == "x.right", far.text
+    beyond = http.post("/api/rig/move", headers=auth, json={"q": {"left": [1.9, 3.0]}})
+    assert beyond.status_code == 422 and beyond.json()["field"] == "q.left", beyond.text
+    assert "range" in beyond.json()["reason"]
 
 
 def test_calibration_is_kept(sim_service, homed):

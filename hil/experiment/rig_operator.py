@@ -4,21 +4,21 @@ did with MON30 and the drives' own jog.
 
 Every motion is a reference `rig.ref.*` that a joint PD at low gain follows: a move takes the
 reference to the goal `rig.goal.*` at no more than `rig.max_speed`; a jog moves it at
-`rig.jog.*` while the jog is renewed (`rig.jog_seq` changed) at least every JOG_RENEW_S, and
-a released or lost jog stops where the arm is (reference and goal taken from the measured
-angles). The torque is capped at
-`rig.torque_share` of each joint's torque limit. Every one is a live parameter (hil.loop.params),
-so a jog or a move is a parameter group, taken at the next tick. The command and motion checks
-of every run (hil.safety.checks.SafetyMonitor: joint range, speed, workspace, the arms'
-clearance) run on every tick as the setups' controller runs them, the loop's own checks as in
-any run, and the e-stop flag wins over all of it.
+`rig.jog.*` while the jog is renewed (`rig.jog_seq` changed) at least every JOG_RENEW_S, and a
+released or lost jog stops where the arm is (reference and goal taken from the measured
+angles). The torque is capped at `rig.torque_share` of each joint's torque limit. Every one is
+a live parameter (hil.loop.params), so a jog or a move is a parameter group, taken at the next
+tick. The command and motion checks of every run (hil.safety.checks.SafetyMonitor: joint range,
+speed, workspace, the arms' clearance) run on every tick as the setups' controller runs them,
+the loop's own checks as in any run, and the e-stop flag wins over all of it.
 
-Values (docs/service.md "The rig", with the reasons): the speed cap 0.2 rad/s by default and
-at most 0.5 rad/s, the torque share 0.25 by default and at most 0.5, a jog renewal 0.2 s; the
-PD is the pose holder's (appendix C, 0.25 s settling, the gains of every start move) with an
-integral of the same time (INTEGRAL_S), clamped to the torque cap; it is low
-beside a run's impedance, and the stiffest that still pulls joint 1 off its Coulomb friction
-within tens of milliradians of lag (a softer one sat still in a jog on the stand-in).
+Values (docs/service.md "The rig", with the reasons): the speed cap 0.2 rad/s by default and at
+most 0.5 rad/s, the torque share 0.25 by default and at most 0.5, a jog renewal 0.2 s; the PD
+is the pose holder's (appendix C, 0.25 s settling, the gains of every start move) with an
+integral of the same time (hil.experiment.joint_pd.INTEGRAL_S) that runs only while the
+reference stands, clamped to the torque cap; it is low beside a run's impedance, and the
+stiffest that still pulls joint 1 off its Coulomb friction within tens of milliradians of lag
+(a softer one sat still in a jog on the stand-in).
 """
 
 import math
@@ -28,7 +28,7 @@ import numpy as np
 from drivers.connect import open_rig_io, rig_from_connection
 from drivers.rig import ARMS, RigDescription
 from hil.control.pd import JointPD, pd_torque_into
-from hil.experiment.joint_pd import PoseHold
+from hil.experiment.joint_pd import INTEGRAL_S, PoseHold
 from hil.loop.core import LoopParts
 from hil.loop.parts import LoopController, Status
 from hil.loop.symbols import SymbolTable, arm_joint_names
@@ -37,14 +37,13 @@ from hil.maths.velocity import BackwardDifference
 from hil.safety.checks import SafetyLimits, SafetyMonitor
 from hil.safety.profiles import profile as safety_profile
 
-SPEED_DEFAULT = 0.2  # rad/s: 0.1 m/s at a link's end of about 0.5 m, easy to follow by eye
+SPEED_DEFAULT = 0.2  # rad/s: under 0.08 m/s at the end of a 0.38 m arm, easy to follow by eye
 SPEED_MAX = 0.5  # rad/s
 # Of each joint's torque limit: 22 N m and 2.45 N m, 5 and 2.5 times Table D-1's breakaway
 # friction (4.41, 0.98 N m), which a tenth (an elbow capped at its breakaway) never passed.
 TORQUE_SHARE_DEFAULT = 0.25
 TORQUE_SHARE_MAX = 0.5
 JOG_RENEW_S = 0.2  # a jog moves only while renewed at least this often
-INTEGRAL_S = 0.25  # the integral's time: the PD's settling time
 MOTIONS = ("holding", "moving", "jogging")  # `rig.motion` codes
 
 

@@ -237,17 +237,27 @@ class RigOperations:
             raise SetupInvalid([FieldError("q", "give either q (joint angles) or x "
                                                 "(end-effector positions), not both")])
         if q is not None:
-            return {arm: [float(v) for v in qs] for arm, qs in q.items()}
-        kin = rig_kinematics()
-        home = rig_from_connection(self.rig.connection).home_pose()
-        goal = {}
-        for arm, xy in x.items():
+            goal = {arm: [float(v) for v in qs] for arm, qs in q.items()}
+        else:
+            kin = rig_kinematics()
+            home = rig_from_connection(self.rig.connection).home_pose()
+            goal = {}
+            for arm, xy in x.items():
+                a = ARMS.index(arm)
+                try:
+                    qs = kin[a].ik(xy, 1 if home[a][1] >= 0 else -1)
+                except ValueError as exc:
+                    raise SetupInvalid([FieldError(f"x.{arm}", str(exc))]) from None
+                goal[arm] = [float(v) for v in qs]
+        limits = SafetyLimits()  # a goal the safety monitor would fault on is refused here
+        for arm, qs in goal.items():
             a = ARMS.index(arm)
-            try:
-                qs = kin[a].ik(xy, 1 if home[a][1] >= 0 else -1)
-            except ValueError as exc:
-                raise SetupInvalid([FieldError(f"x.{arm}", str(exc))]) from None
-            goal[arm] = [float(v) for v in qs]
+            for j, v in enumerate(qs):
+                lo, hi = limits.q_min[a][j], limits.q_max[a][j]
+                if not lo <= v <= hi:
+                    raise SetupInvalid([FieldError(f"{'q' if q is not None else 'x'}.{arm}", (
+                        f"q{j + 1} = {v:.4f} rad is outside the joint's range [{lo:g}, "
+                        f"{hi:g}] rad (hil.safety.checks.SafetyLimits)"))])
         return goal
 
     @staticmethod
