@@ -22,6 +22,7 @@ TIERS = {
     "test_console_runs.py": "cli",
     "test_console_setup.py": "cli",
     "test_console_rig.py": "cli",
+    "test_console_xy.py": "cli",
     "test_ekf.py": "unit",
     "test_filters.py": "unit",
     "test_stalls.py": "unit",

@@ -12,7 +12,7 @@ import { TracePlot } from "./plots.js";
 import { JOINT_CHANNELS, RigPanel } from "./rig.js";
 import { setupEditor } from "./setup_form.js";
 import { openStream } from "./stream.js";
-import { XY_CHANNELS, XYView } from "./xy.js";
+import { PHASE_CHANNEL, XY_CHANNELS, XYView } from "./xy.js";
 
 const $ = (id) => document.getElementById(id);
 export const ESTOP_KEY = "Escape";
@@ -234,15 +234,15 @@ function closeStream() {
   }
 }
 
-// (Re)opens the run's stream for every plot's channels and the XY view's (the paths and the
-// arms' joint angles), from the run's first tick: the plots and the XY view are refilled from
+// (Re)opens the run's stream for every plot's channels and the XY view's (the paths, the
+// phase index and the arms' joint angles), from the run's first tick: the plots and the XY view are refilled from
 // the replay, then go on live.
 async function restartStream() {
   closeStream();
   const mine = generation;
   const run = hc.run;
   const known = new Set(hc.symbols.map((s) => s.name));
-  const drawn = [...XY_CHANNELS, ...JOINT_CHANNELS].filter((n) => known.has(n));
+  const drawn = [...XY_CHANNELS, PHASE_CHANNEL, ...JOINT_CHANNELS].filter((n) => known.has(n));
   const names = [...new Set([...hc.plots.flatMap((p) => p.channels.map((c) => c.name)),
                              ...drawn])];
   hc.plots.forEach((p) => p.clear());
@@ -268,11 +268,15 @@ async function restartStream() {
         for (let i = 0; i < f.n; i++) out[i] = f.rows[i * width + j];
         return out;
       };
-      const t = new Array(f.n);
-      for (let i = 0; i < f.n; i++) t[i] = f.rows[i * width] * period;
+      const ticks = new Array(f.n);
+      for (let i = 0; i < f.n; i++) ticks[i] = f.rows[i * width];
+      const t = ticks.map((tick) => tick * period);
       for (const plot of hc.plots) plot.append(t, plot.channels.map((c) => column(c.name)));
-      if (index("left.x") >= 0) hc.xy.append("left", column("left.x"), column("left.y"));
-      if (index("right.x") >= 0) hc.xy.append("right", column("right.x"), column("right.y"));
+      const arms = {};
+      for (const arm of ["left", "right"]) {
+        if (index(`${arm}.x`) >= 0) arms[arm] = [column(`${arm}.x`), column(`${arm}.y`)];
+      }
+      hc.xy.appendFrame(ticks, index(PHASE_CHANNEL) >= 0 ? column(PHASE_CHANNEL) : null, arms);
       if (f.n && JOINT_CHANNELS.every((n) => index(n) >= 0)) {  // the arms at the last tick
         const last = (f.n - 1) * width;
         hc.rig.streamed(JOINT_CHANNELS.map((n) => f.rows[last + 1 + index(n)]), f.rows[last]);

@@ -1,10 +1,17 @@
 // The XY view: both end-effectors' paths so far in the plane (from the streamed left.x/y,
-// right.x/y), the setup's per-phase targets and its obstacles with their repulsion radius.
-// Equal scales on both axes; the frame fits what there is to draw.
+// right.x/y), the setup's per-phase targets, the straight segment of each phase begun (from
+// where the arm was at the phase's first streamed tick to its target), the payload's string
+// between the end-effectors at the newest sample, and the obstacles with their repulsion
+// radius. What is drawn is what hil/experiment/figure.py draws of a run. Equal scales on both
+// axes; the frame fits what there is to draw.
 
 const ARMS = { left: "#1f77b4", right: "#d62728" };
 const ARM_LINKS = { left: "rgba(31, 119, 180, 0.35)", right: "rgba(214, 39, 40, 0.35)" };
+const PAYLOAD = "#2ca02c";
 export const XY_CHANNELS = ["left.x", "left.y", "right.x", "right.y"];
+// The setup controller's phase index: a phase begins at a sample whose index differs from
+// the sample before (figure.py's PHASE).
+export const PHASE_CHANNEL = "exp.phase";
 const MARGIN_PX = 24;
 
 function range(values) {
@@ -21,6 +28,8 @@ export class XYView {
     this.canvas = canvas;
     this.clear();
     this.targets = { left: [], right: [] };
+    this.phases = [];  // per phase {left, right}: its target [x m, y m] for the arm, or null
+    this.payload = false;
     this.obstacles = [];
     this.arms = null;  // {arm: [base, elbow, end-effector]} ([x m, y m] each), as drawn
     this.armsLabel = "";
@@ -28,17 +37,24 @@ export class XYView {
 
   clear() {
     this.paths = { left: { x: [], y: [] }, right: { x: [], y: [] } };
+    this.phaseStarts = {};  // phase index: {tick, at: {arm: [x m, y m]}} at its first sample
+    this.lastPhase = null;
     this.dirty = true;
   }
 
   // The setup's JSON form (GET /api/setups/{name}): its phases' targets, its obstacles.
   setSetup(setup) {
     this.targets = { left: [], right: [] };
+    this.phases = [];
     for (const phase of (setup && setup.phases) || []) {
+      const targets = {};
       for (const arm of ["left", "right"]) {
-        if (Array.isArray(phase[arm])) this.targets[arm].push(phase[arm]);
+        targets[arm] = Array.isArray(phase[arm]) ? phase[arm] : null;
+        if (targets[arm]) this.targets[arm].push(phase[arm]);
       }
+      this.phases.push(targets);
     }
+    this.payload = Boolean(setup && setup.plant && setup.plant.payload);
     this.obstacles = ((setup && setup.obstacles) || []).map((o) => ({
       position: o.position, radius: o.radius_m || 0, influence: o.influence_m || 0,
     }));
@@ -49,6 +65,48 @@ export class XYView {
     this.paths[arm].x.push(...xs);
     this.paths[arm].y.push(...ys);
     this.dirty = true;
+  }
+
+  // One frame of the stream: its `ticks`, the phase index at each (null when the setup's
+  // controller publishes none: the run is then phase 0 from its first sample, as in
+  // figure.py) and {arm: [xs, ys]} (m) of the arms streamed.
+  appendFrame(ticks, phase, arms) {
+    for (let i = 0; i < ticks.length; i++) {
+      const p = phase ? phase[i] : 0;
+      if (p === this.lastPhase) continue;
+      this.lastPhase = p;
+      if (p in this.phaseStarts) continue;  // a phase begun again keeps its first start
+      const at = {};
+      for (const [arm, [xs, ys]] of Object.entries(arms)) at[arm] = [xs[i], ys[i]];
+      this.phaseStarts[p] = { tick: ticks[i], at };
+    }
+    for (const [arm, [xs, ys]] of Object.entries(arms)) this.append(arm, xs, ys);
+  }
+
+  // The straight segment of each phase begun and each arm the phase gives a target:
+  // {phase, arm, tick (the phase's first sample), start, end (the target)}, [x m, y m].
+  get segments() {
+    const out = [];
+    for (const [p, start] of Object.entries(this.phaseStarts)) {
+      const targets = this.phases[p];
+      if (!targets) continue;
+      for (const arm of ["left", "right"]) {
+        if (targets[arm] && start.at[arm]) {
+          out.push({ phase: Number(p), arm, tick: start.tick, start: start.at[arm],
+                     end: targets[arm] });
+        }
+      }
+    }
+    return out;
+  }
+
+  // The payload's string at the newest sample: [left end-effector, right end-effector]
+  // ([x m, y m] each), or null (no payload in the setup, or no sample of both arms yet).
+  get payloadLine() {
+    const { left, right } = this.paths;
+    if (!this.payload || !left.x.length || !right.x.length) return null;
+    const n = left.x.length - 1, m = right.x.length - 1;
+    return [[left.x[n], left.y[n]], [right.x[m], right.y[m]]];
   }
 
   // Both arms' points (web/rig.js armPoints) and what they were drawn from; kept through a
@@ -118,6 +176,25 @@ export class XYView {
       ctx.arc(px(points[1][0]), py(points[1][1]), 3, 0, 2 * Math.PI);  // the elbow
       ctx.fill();
     }
+    const line = this.payloadLine;
+    if (line) {
+      ctx.strokeStyle = PAYLOAD;
+      ctx.lineWidth = 1.5;
+      ctx.beginPath();
+      ctx.moveTo(px(line[0][0]), py(line[0][1]));
+      ctx.lineTo(px(line[1][0]), py(line[1][1]));
+      ctx.stroke();
+    }
+    for (const { arm, start, end } of this.segments) {
+      ctx.strokeStyle = ARMS[arm];
+      ctx.lineWidth = 1;
+      ctx.setLineDash([1, 3]);
+      ctx.beginPath();
+      ctx.moveTo(px(start[0]), py(start[1]));
+      ctx.lineTo(px(end[0]), py(end[1]));
+      ctx.stroke();
+      ctx.setLineDash([]);
+    }
     for (const [arm, colour] of Object.entries(ARMS)) {
       const p = this.paths[arm];
       ctx.strokeStyle = colour;
@@ -138,7 +215,8 @@ export class XYView {
     }
     ctx.fillStyle = "#555";
     ctx.font = "12px system-ui, sans-serif";
-    ctx.fillText(`${(span * 100).toFixed(1)} cm across; x: targets`, 6, height - 6);
+    const key = `; x: targets, dotted: straight paths${this.payload ? ", green: string" : ""}`;
+    ctx.fillText(`${(span * 100).toFixed(1)} cm across${key}`, 6, height - 6);
     if (this.arms) ctx.fillText(this.armsLabel, 6, 14);
   }
 }
