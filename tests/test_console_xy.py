@@ -69,11 +69,14 @@ def test_the_payloads_string_joins_the_newest_points(page, service):
     wait_js(page, "window.hilConsole.setup && window.hilConsole.setup.name "
                   "=== 'dual-arm string transport'")
     assert page.evaluate("window.hilConsole.xy.payloadLine") is None  # no sample yet
-    run_to_its_end(page, service, 1.0)
+    # ended while both arms still move (later the left one rests at its target), so the
+    # newest point differs from the one before it
+    run_to_its_end(page, service, 0.4)
     drawn = page.evaluate("""() => { const xy = window.hilConsole.xy;
         return {line: xy.payloadLine, paths: xy.paths, segments: xy.segments}; }""")
     paths = drawn["paths"]
-    assert len(paths["left"]["x"]) > 1
+    for arm in ("left", "right"):
+        assert paths[arm]["x"][-1] != paths[arm]["x"][-2], arm
     assert drawn["line"] == [[paths[a][axis][-1] for axis in ("x", "y")]
                              for a in ("left", "right")]
     assert drawn["line"][0] != drawn["line"][1]
