@@ -215,8 +215,9 @@ export class XYView {
     }
     ctx.fillStyle = "#555";
     ctx.font = "12px system-ui, sans-serif";
-    const key = `; x: targets, dotted: straight paths${this.payload ? ", green: string" : ""}`;
-    ctx.fillText(`${(span * 100).toFixed(1)} cm across${key}`, 6, height - 6);
+    ctx.fillText(`x: targets, dotted: straight paths${this.payload ? ", green: string" : ""}`,
+                 6, height - 22);
+    ctx.fillText(`${(span * 100).toFixed(1)} cm across`, 6, height - 6);
     if (this.arms) ctx.fillText(this.armsLabel, 6, 14);
   }
 }
