@@ -102,7 +102,8 @@ def test_homing_reads_the_true_angles(sim_service, homed):
     """After homing at the stand-in's power-up pose the session's angles are the plant's."""
     after = homed["after"]
     assert after["homing"]["homed"] is True and after["session"]["state"] == "running"
-    assert all(d["torque_mode"] and d["analog_mode"] for d in after["drives"]), after["drives"]
+    assert all(d["torque_mode"] and d["analog_mode"] and d["alarm"] is False
+               for d in after["drives"]), after["drives"]
     q, truth = np.array(after["session"]["q"]), np.array(after["standin"]["q"])
     np.testing.assert_allclose(q, truth, atol=2 * RESOLVER_RAD)
     counters = after["session"]["counters"]

@@ -89,6 +89,8 @@ class RigOperator(LoopController):
                                    description="the reference the low-gain PD follows"),
             "qd": table.add_array(j("qd", "rig."), (2, 2), unit="rad/s",
                                   description="joint velocity, backward difference"),
+            "alarm": table.add_array(j("alarm", "rig."), (2, 2),
+                                     description="1 while the joint's drive reports an alarm"),
         }
         self._i_seq = table.add("rig.jog_seq", writable=True, lo=0.0, hi=2.0 ** 52,
                                 description="changed by each jog renewal")
@@ -100,8 +102,8 @@ class RigOperator(LoopController):
         self._i_motion = table.add("rig.motion", description="0 holding, 1 moving, 2 jogging")
 
     def bind(self, table: SymbolTable):
-        self.goal, self.jog, self.ref, self.qd = (table.view(self._slots[n])
-                                                  for n in ("goal", "jog", "ref", "qd"))
+        self.goal, self.jog, self.ref, self.qd, self.alarm = (
+            table.view(self._slots[n]) for n in ("goal", "jog", "ref", "qd", "alarm"))
         self._values = table.values
 
     def warmup(self, m):
@@ -143,6 +145,7 @@ class RigOperator(LoopController):
             self.ref += self._step
             motion = 1 if self._step.any() else 0
         v[self._i_motion] = motion
+        np.copyto(self.alarm, m.drive_alarm)
         qd = self._vel.update(m.q, m.sample_dt_s)
         np.copyto(self.qd, qd)
         pd_torque_into(self.k, self.b, m.q, qd, self.ref, self.tau, self._scratch)

@@ -163,7 +163,8 @@ class RigSession:
 
     def pose(self) -> dict:
         """The measured angles, the operator's reference and goal ([arm, joint] rad lists),
-        the joint speeds (rad/s), the motion, the tick and the rig's counters (COUNTERS: the
+        the joint speeds (rad/s), each joint's drive alarm (1 while it reports one), the
+        motion, the tick and the rig's counters (COUNTERS: the
         bridge's frame seq, lost and stale frames, drives with an alarm, arms enabled); {}
         without a running loop."""
         symbols = None if self.loop is None else self.loop.symbols
@@ -175,6 +176,7 @@ class RigSession:
             return [v[0:2], v[2:4]]
 
         return {"q": arr("q"), "ref": arr("q", "rig.ref."), "goal": arr("q", "rig.goal."),
-                "qd": arr("qd", "rig."), "motion": MOTIONS[int(symbols.get("rig.motion"))],
+                "qd": arr("qd", "rig."), "alarm": arr("alarm", "rig."),
+                "motion": MOTIONS[int(symbols.get("rig.motion"))],
                 "tick": int(symbols.get("loop.tick")), "state": self.state().label,
                 "counters": {k: int(symbols.get(f"rig.{k}")) for k in COUNTERS}}

@@ -22,6 +22,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from drivers.connect import rig_from_connection
+from drivers.rig import ARMS
 from hil.errors import Busy, FieldError, IllegalStateMove, RigFailed, SetupInvalid
 from hil.experiment.rig_operator import JOG_RENEW_S, SPEED_MAX, TORQUE_SHARE_MAX
 from hil.experiment.rig_session import RigSession
@@ -33,7 +34,6 @@ from hil.service.store import utc_now
 from hil.standin import sim_pose
 
 _logger = logging.getLogger("hil.service")
-ARMS = ("left", "right")
 LOCKSTEP_REFUSAL = ("the lockstep rig has no plant that outlives a run: each run's stand-in "
                     "powers up at the setup's start (homing, calibration, jog and move need "
                     "`hil serve --rig sim` or a real rig)")
@@ -101,16 +101,20 @@ class RigOperations:
 
     def _drives(self, pose: dict) -> list:
         """Each drive's mode from the last set-up's read-back, its servo (on while a session
-        or a run drives the rig), and the session's alarm and bridge counters."""
+        or a run drives the rig) and its alarm as the session's loop reads it (None without
+        a session)."""
         rig = rig_from_connection(self.rig.connection or {})
         readback = (self.drive_setup or {}).get("drives", {})
         servo = bool(pose) or self.run_holds is not None
+        alarm = pose.get("alarm")
         out = []
         for j in rig.joints:
             got = readback.get(str((j.arm, j.joint)), {})
             out.append({"arm": j.arm, "joint": j.joint, "axis": j.axis, "drive": j.drive,
                         "torque_mode": got.get("torque_mode"),
                         "analog_mode": got.get("analog_mode"), "servo": servo,
+                        "alarm": None if alarm is None
+                        else bool(alarm[ARMS.index(j.arm)][j.joint - 1]),
                         "readback": got})
         return out
 
