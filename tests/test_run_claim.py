@@ -124,7 +124,14 @@ def refused_while_the_first_runs(folder: Path, setup: Path, conn: Path, events: 
         with open(log2, "w") as err2:
             t0 = time.monotonic()
             second = hil_run(setup, conn, folder / "second", err2)
-            out2, _ = second.communicate(timeout=120)
+            try:
+                out2, _ = second.communicate(timeout=120)
+            except subprocess.TimeoutExpired:  # it ran: the claim was free, or it is a bug
+                second.kill()
+                second.communicate()
+                if first.poll() is not None:  # the first had ended on its own (its fault)
+                    return f"exit {first.returncode}: {first.stdout.read()[:1500]}"
+                raise
             refused_in = time.monotonic() - t0
         if first.poll() is not None:
             return f"exit {first.returncode}: {first.stdout.read()[:1500]}"

@@ -443,6 +443,8 @@ async function makeEditor() {
       root: $("setup-form"), nameInput: $("setup-save-name"), save: $("setup-save"),
       revert: $("setup-revert"),
     }, show, (name) => loadSetups(name));
+    // a setup chosen while the schema was on its way: the form shows it too
+    if (hc.setup) hc.editor.load($("setup").value, hc.setup);
   } catch (e) {
     show(`the setup form: ${e.message}`);
   }

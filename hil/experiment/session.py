@@ -301,8 +301,8 @@ class RunSession:
     def send(self, op: str, *, timeout: float = 5.0, **fields) -> dict:
         """Send one command (hil.loop.core `_command`: params, hold, resume, start, stop with
         `by`, trigger_arm, trigger_force, trigger_disarm) and return the loop's reply
-        (`ok`, `reason`, `tick`, `state`); IllegalStateMove once the run has ended,
-        TimeoutError without a reply within `timeout` s."""
+        (`ok`, `reason`, `tick`, `state`); IllegalStateMove once the run has ended (also
+        when it ended before it answered), TimeoutError without a reply within `timeout` s."""
         state = self.state
         if self._reader is None or self._halt.is_set() or state.ended:
             raise IllegalStateMove(state.label, op, ())
@@ -315,8 +315,11 @@ class RunSession:
                     "accepted": None, "reason": "", "applied_tick": None, "changes": [],
                     "refused": None}
             if not self._cond.wait_for(lambda: cmd_id in self._answers, timeout):
+                state = self.state
+                if state.ended:  # it ended before it took the command: nothing to answer
+                    raise IllegalStateMove(state.label, op, ())
                 raise TimeoutError(f"no reply to {op} within {timeout} s (state "
-                                   f"{self.state.label})")
+                                   f"{state.label})")
             return self._answers[cmd_id]
 
     def stop(self, by: str = "user", timeout: float = 5.0) -> dict | None:

@@ -193,7 +193,8 @@ class RigOperations:
     def _running(self, op: str, who: dict) -> RigSession:
         """The warm session, started (homing and biases kept) when there is none running."""
         self._refuse(op)
-        if self.session is None or not self.session.alive:
+        session = self.session
+        if session is None or not session.alive or session.state().ended:
             self._restart(op, who, keep_homing=True, keep_bias=True)
         return self.session
 
