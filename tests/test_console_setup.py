@@ -104,6 +104,9 @@ def test_the_form_saved_unchanged_is_the_same_setup(page, service, example):
 
 def test_refusals_show_at_their_fields(page, service, tmp_path):
     open_form(page, service)
+    # the edits below are of the line example's form (the tests before stored others)
+    page.select_option("#setup", "line")
+    wait_js(page, "document.getElementById('setup-save-name').value === 'line'")
     allow_refusals(page, 422, "/api/setups/line-edited")
     page.fill("#setup-save-name", "line-edited")
     # a nested matrix: K as a 2 x 2 matrix that is not symmetric (the second stage)
