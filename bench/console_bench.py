@@ -26,6 +26,7 @@ from playwright.sync_api import sync_playwright
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
+from console_browser import wait_js  # noqa: E402
 from service_process import Service  # noqa: E402
 
 from hil.loop.trace_file import load_trace  # noqa: E402
@@ -49,15 +50,15 @@ def attach_page(browser, svc, names: list):
     page = browser.new_page(viewport={"width": 1280, "height": 720})
     page.goto(svc.url + "/")
     page.fill("#token", svc.token)
-    page.wait_for_function("window.hilConsole && window.hilConsole.run "
-                           "&& window.hilConsole.stream.state === 'live'", timeout=60000)
+    wait_js(page, "window.hilConsole && window.hilConsole.run "
+                  "&& window.hilConsole.stream.state === 'live'", 60)
     page.fill("#decimation", "1")
     page.dispatch_event("#decimation", "change")
     page.evaluate("(names) => { const t = window.hilConsole.ticked; t.clear(); "
                   "names.forEach((n) => t.add(n)); }", names)
     page.click("#add-plot")
-    page.wait_for_function("window.hilConsole.stream.state === 'live' && "
-                           "window.hilConsole.stream.samples > 1000", timeout=60000)
+    wait_js(page, "window.hilConsole.stream.state === 'live' && "
+                  "window.hilConsole.stream.samples > 1000", 60)
     page.evaluate(COUNT_FRAMES)
     cdp = page.context.new_cdp_session(page)
     cdp.send("Performance.enable")
@@ -115,14 +116,15 @@ def main(argv=None):
             page.close()
             svc.http.post(f"/api/runs/{rid}/stop", headers=svc.auth)
             svc.wait_run(rid, ("stopped", "done"))
-            trace = load_trace(run["run_dir"] + "/trace.htr")
+            trace = load_trace(run["run_dir"] + "/trace.htr")  # read while it exists
+            ticks, lateness = np.asarray(trace["tick"]), np.asarray(trace["lateness_us"])
         finally:
             browser.close()
             svc.kill()
     for w in windows:
         a, b = w["ticks"]
-        sel = (trace["tick"] >= a) & (trace["tick"] < b)
-        w["lateness_us_p99"] = float(np.percentile(trace["lateness_us"][sel], 99))
+        sel = (ticks >= a) & (ticks < b)
+        w["lateness_us_p99"] = float(np.percentile(lateness[sel], 99))
     pairs = [(w["lateness_us_p99"], v["lateness_us_p99"]) for w, v in
              zip(windows[::2], windows[1::2], strict=True)]
     ratios = [a / b if b > 0 else None for a, b in pairs]
