@@ -5,10 +5,13 @@ helpers. Each test module imports the fixtures it uses (module-scoped: one servi
 
 Playwright's own browsers are not used: /usr/bin/chromium is (tests/run.sh installs it)."""
 
+import csv
+import io
 import re
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from playwright.sync_api import sync_playwright
 from service_process import ROOT, Service
@@ -38,16 +41,31 @@ def _unexpected(tab, message) -> bool:
                             for status, path in _allowed.get(id(tab), ())))
 
 
-@pytest.fixture(scope="module")
-def service(tmp_path_factory):
-    svc = Service(tmp_path_factory.mktemp("console") / "data", "--rig", "lockstep")
+def console_service(folder, rig: str = "lockstep") -> Service:
+    """`hil serve --rig RIG` in `folder` with the example setup stored as `line`."""
+    svc = Service(folder / "data", "--rig", rig)
     got = svc.http.post("/api/setups", params={"name": "line"}, content=SETUP.read_bytes(),
                         headers={**svc.auth, **TOML})
     assert got.status_code == 201, got.text
     # the first symbol table in a fresh tree compiles the loop's kernels: here, not in a page
     assert svc.http.get("/api/setups/line/symbols", timeout=300).status_code == 200
+    return svc
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    svc = console_service(tmp_path_factory.mktemp("console"))
     yield svc
     assert not svc.kill(), "children of hil serve outlived it"
+
+
+def trace_csv(service, run_id: int, channels: str) -> dict:
+    """The run's CSV export as columns by name (the header's `name [unit]` without the unit)."""
+    got = service.http.get(f"/api/runs/{run_id}/trace.csv", params={"channels": channels})
+    assert got.status_code == 200, got.text
+    rows = list(csv.reader(io.StringIO(got.text)))
+    names = [h.split(" [")[0] for h in rows[0]]
+    return {n: np.array([float(r[i]) for r in rows[1:]]) for i, n in enumerate(names)}
 
 
 @pytest.fixture(scope="module")

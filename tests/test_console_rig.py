@@ -17,15 +17,12 @@ import numpy as np
 import pytest
 from console_browser import (
     ENDED,
-    SETUP,
-    TOML,
     allow_refusals,
     open_console,
     screenshots,
     start_from_page,
     wait_js,
 )
-from service_process import Service
 
 from hil.loop.trace_file import load_trace
 
@@ -41,11 +38,7 @@ STALLS = ("deadline", "sensor_stale")
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     """`hil serve --rig sim`, never homed, with the example setup stored (the page's plots)."""
-    svc = Service(tmp_path_factory.mktemp("rig-console") / "data", "--rig", "sim")
-    got = svc.http.post("/api/setups", params={"name": "line"}, content=SETUP.read_bytes(),
-                        headers={**svc.auth, **TOML})
-    assert got.status_code == 201, got.text
-    assert svc.http.get("/api/setups/line/symbols", timeout=300).status_code == 200
+    svc = cb.console_service(tmp_path_factory.mktemp("rig-console"), "sim")
     yield svc
     assert not svc.kill(), "children of hil serve outlived it"
 

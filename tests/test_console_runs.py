@@ -3,8 +3,6 @@ lockstep`: the XY view's points are the trace's (its CSV export at the same tick
 runs overlaid show one curve per run and arm with the trace's values and a legend naming each
 run, and a seventh run is refused. Fixtures and helpers: tests/console_browser.py."""
 
-import csv
-import io
 from pathlib import Path
 
 import console_browser as cb
@@ -15,15 +13,6 @@ from hil.loop.trace_file import load_trace
 
 browser, page, service = cb.browser, cb.page, cb.service  # the shared fixtures
 SIGNAL = "left.q1"
-
-
-def trace_csv(service, run_id: int, channels: str) -> dict:
-    """The run's CSV export as columns by name (the header's `name [unit]` without the unit)."""
-    got = service.http.get(f"/api/runs/{run_id}/trace.csv", params={"channels": channels})
-    assert got.status_code == 200, got.text
-    rows = list(csv.reader(io.StringIO(got.text)))
-    names = [h.split(" [")[0] for h in rows[0]]
-    return {n: np.array([float(r[i]) for r in rows[1:]]) for i, n in enumerate(names)}
 
 
 def finished_run(service, duration_s: float) -> dict:
@@ -41,7 +30,7 @@ def test_the_xy_view_draws_the_traces_points(page, service):
     assert page.evaluate("window.hilConsole.stream.lost") == 0
     paths = page.evaluate("window.hilConsole.xy.paths")
     decimation = int(page.input_value("#decimation"))
-    trace = trace_csv(service, run_id, "left.x,left.y,right.x,right.y")
+    trace = cb.trace_csv(service, run_id, "left.x,left.y,right.x,right.y")
     at = trace["tick"] % decimation == 0  # the ticks the page asked the stream for
     for arm in ("left", "right"):
         for axis in ("x", "y"):

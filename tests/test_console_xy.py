@@ -4,8 +4,6 @@ at the phase's first tick and ends at the setup's target; the payload's string j
 arms' newest drawn points, and a setup without payload draws none. Fixtures and helpers:
 tests/console_browser.py."""
 
-import csv
-import io
 import tomllib
 
 import console_browser as cb
@@ -15,15 +13,6 @@ from console_browser import ROOT, TOML, open_console, start_from_page, wait_js
 browser, page, service = cb.browser, cb.page, cb.service  # the shared fixtures
 XY = ("left.x", "left.y", "right.x", "right.y")
 STRING = ROOT / "examples" / "dual-arm-string.toml"
-
-
-def trace_csv(service, run_id: int, channels: str) -> dict:
-    """The run's CSV export as columns by name (the header's `name [unit]` without the unit)."""
-    got = service.http.get(f"/api/runs/{run_id}/trace.csv", params={"channels": channels})
-    assert got.status_code == 200, got.text
-    rows = list(csv.reader(io.StringIO(got.text)))
-    names = [h.split(" [")[0] for h in rows[0]]
-    return {n: np.array([float(r[i]) for r in rows[1:]]) for i, n in enumerate(names)}
 
 
 def run_to_its_end(tab, service, duration_s: float) -> int:
@@ -41,7 +30,7 @@ def test_each_phase_begun_has_its_straight_segment(page, service):
     open_console(page, service)
     # both phases begun (1.2 s each), the second not ended
     run_id = run_to_its_end(page, service, 2.0)
-    trace = trace_csv(service, run_id, ",".join((*XY, "exp.phase")))
+    trace = cb.trace_csv(service, run_id, ",".join((*XY, "exp.phase")))
     phase = trace["exp.phase"]
     first = np.flatnonzero(np.concatenate(([True], phase[1:] != phase[:-1])))
     assert phase[first].tolist() == [0, 1] and trace["tick"][first[1]] > 0
